@@ -1,0 +1,39 @@
+# make setup: .venv with everything; make test: lint + tests; make demo: the pipeline, small.
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+DEMO := runs/demo
+
+# Python 3.12 or 3.13 (lerobot 0.6 needs >= 3.12): from PATH, else any that pyenv has.
+PYTHON ?= $(shell for p in python3.12 python3.13 python3; do \
+	  command -v $$p >/dev/null 2>&1 && $$p -c 'import sys; sys.exit(sys.version_info[:2] not in ((3,12),(3,13)))' 2>/dev/null \
+	  && { command -v $$p; exit 0; }; done; \
+	if command -v pyenv >/dev/null 2>&1; then \
+	  v=$$(pyenv versions --bare 2>/dev/null | grep -E '^3\.1[23]\.[0-9]+$$' | tail -n 1); \
+	  [ -n "$$v" ] && echo "$$(pyenv root)/versions/$$v/bin/python3"; fi)
+
+.PHONY: setup test lint demo clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@if [ -z "$(PYTHON)" ]; then echo "error: Python 3.12 or 3.13 not found (install it, or pass PYTHON=...)" >&2; exit 2; fi
+	rm -rf $(VENV)
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e ".[test]"
+	touch $(STAMP)
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check craft_data craft_model pipelines cli tests bench
+
+test: $(STAMP) lint
+	$(PY) -m pytest -q
+
+demo: $(STAMP)
+	$(VENV)/bin/craft collect $(DEMO)/ml10 --benchmark ML10 --variations 2 --meta-episodes 1 \
+	  --episodes-per-meta 2 --max-steps 500 --workers 2 --seed 0 --resume
+	$(VENV)/bin/craft info $(DEMO)/ml10
+
+clean:
+	rm -rf $(DEMO)

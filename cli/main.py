@@ -1,0 +1,124 @@
+"""The ``craft`` command line: each command builds a config and calls a pipeline.
+
+Errors in what the user asked for print one line and exit with code 2, without a traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+app = typer.Typer(
+    name="craft", no_args_is_help=True, add_completion=False,
+    help="CRAFT: action-free task inference for meta-RL, pretrained offline on LeRobot data.",
+)
+
+def fail(message: str) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(2)
+
+
+def run_or_fail[T](call: Callable[[], T]) -> T:
+    """Run a pipeline call; a ValueError (bad input) becomes one line and exit code 2."""
+    try:
+        return call()
+    except ValueError as e:
+        fail(str(e))
+
+
+def parse_floats(text: str, option: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        fail(f"{option} takes comma-separated numbers, got {text!r}")
+
+
+@app.command()
+def collect(
+    out: Annotated[Path, typer.Argument(help="Output directory (a new LeRobot dataset).")],
+    benchmark: Annotated[str, typer.Option(
+        help="ML10, ML45, MT50, a task name such as reach-v3 (ML1), or task names joined by ','."
+    )] = "ML10",
+    split: Annotated[str, typer.Option(help="train, test or all.")] = "all",
+    variations: Annotated[int, typer.Option(help="First N of the 50 variations per task.")] = 50,
+    meta_episodes: Annotated[int, typer.Option(help="Meta-episodes per variation.")] = 1,
+    episodes_per_meta: Annotated[int, typer.Option(
+        help="n_H: consecutive episodes on one variation.")] = 10,
+    max_steps: Annotated[int, typer.Option(help="Steps per episode.")] = 500,
+    noise: Annotated[str, typer.Option(
+        help="Action-noise std, comma-separated; meta-episodes cycle through the list.")] = "0.0",
+    policy: Annotated[str, typer.Option(help="scripted (sees the true goal) or random.")] =
+        "scripted",
+    actions: Annotated[bool, typer.Option("--actions/--no-actions",
+                                          help="Record the action column.")] = True,
+    workers: Annotated[int, typer.Option(help="Simulation processes.")] = 2,
+    seed: Annotated[int, typer.Option(help="Seed of the variations, noise and resets.")] = 0,
+    resume: Annotated[bool, typer.Option(help="Continue an interrupted collection.")] = False,
+    commit_every: Annotated[int, typer.Option(
+        help="Frames between durable commits (what a kill costs in re-writing).")] = 100_000,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+) -> None:
+    """Run MetaWorld's scripted policies and store action-free meta-episodes as LeRobot data."""
+    from pipelines.collect import CollectConfig
+    from pipelines.collect import collect as run_collect
+
+    config = run_or_fail(lambda: CollectConfig(
+        out=out, benchmark=benchmark, split=split, variations=variations,
+        meta_episodes=meta_episodes, episodes_per_meta=episodes_per_meta, max_steps=max_steps,
+        noise=parse_floats(noise, "--noise"), policy=policy, record_actions=actions,
+        workers=workers, seed=seed, resume=resume, commit_every_frames=commit_every,
+    ))
+    try:
+        result = run_or_fail(lambda: run_collect(config, show_progress=not quiet))
+    except KeyboardInterrupt:
+        typer.echo(f"interrupted; resume with: craft collect {out} {config.flags()} --resume",
+                   err=True)
+        raise typer.Exit(130) from None
+    if result.meta_episodes == 0:
+        typer.echo(f"{out} is already complete")
+    else:
+        typer.echo(f"wrote {result.meta_episodes} meta-episodes, {result.frames:,} frames to "
+                   f"{out} in {result.seconds:.1f} s ({result.frames_per_s:,.0f} frames/s)")
+
+
+@app.command()
+def info(
+    dataset: Annotated[str, typer.Argument(help="A local directory or a hub repo id.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """Episodes, frames, fps, features and per-task success rate and return of a dataset."""
+    from pipelines.info import dataset_info
+
+    result = run_or_fail(lambda: dataset_info(dataset))
+    if as_json:
+        typer.echo(json.dumps(result, indent=2))
+        return
+    if not result["complete"]:
+        typer.echo(f"{dataset}: collection incomplete, {result['meta_episodes_committed']} of "
+                   f"{result['meta_episodes_total']} meta-episodes written "
+                   f"({result['meta_episodes_staged']} more finished, waiting to be written).")
+        typer.echo(f"resume with: {result['resume']}")
+        return
+    typer.echo(f"{dataset}: {result['episodes']:,} episodes, {result['frames']:,} frames, "
+               f"{result['fps']} fps")
+    typer.echo("features: " + ", ".join(
+        f"{k} {v['dtype']}{tuple(v['shape'])}" for k, v in result["features"].items()))
+    width = max([len(t) for t in result["tasks"]] + [4])
+    typer.echo(f"{'task':<{width}}  episodes  success  mean return")
+    for task, row in result["tasks"].items():
+        success = "-" if row["success_rate"] is None else f"{row['success_rate']:.3f}"
+        typer.echo(f"{task:<{width}}  {row['episodes']:>8}  {success:>7}  "
+                   f"{row['mean_return']:>11.1f}")
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

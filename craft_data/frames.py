@@ -1,0 +1,55 @@
+"""Columns of a LeRobot v3.0 dataset read straight from its parquet files with pyarrow.
+
+lerobot's ``hf_dataset`` converts frame by frame (NOTES.md: ~1.95 s for 10k frames against
+~0.4 s here); training and reports need whole columns as contiguous arrays. Only the columns
+asked for are read, so image and video columns are never decoded.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+
+def read_info(root: Path) -> dict:
+    return json.loads((Path(root) / "meta" / "info.json").read_text())
+
+
+def data_files(root: Path) -> list[Path]:
+    return sorted((Path(root) / "data").glob("chunk-*/file-*.parquet"))
+
+
+def column_to_numpy(column: pa.ChunkedArray) -> np.ndarray:
+    """A parquet column as (N,) or (N, D) numpy; fixed-size lists become 2-D arrays."""
+    array = column.combine_chunks()
+    if pa.types.is_fixed_size_list(array.type) or pa.types.is_list(array.type):
+        flat = array.flatten().to_numpy(zero_copy_only=False)
+        return flat.reshape(len(array), -1)
+    return array.to_numpy(zero_copy_only=False)
+
+
+def read_columns(root: Path, columns: list[str]) -> dict[str, np.ndarray]:
+    """``columns`` of every frame, in frame ``index`` order. Missing columns raise a ValueError
+    that names the columns there are."""
+    files = data_files(root)
+    if not files:
+        raise ValueError(f"{root} has no data files (data/chunk-*/file-*.parquet)")
+    available = pq.read_schema(files[0]).names
+    missing = [c for c in columns if c not in available]
+    if missing:
+        raise ValueError(f"{root} has no column {', '.join(missing)}; "
+                         f"its columns are: {', '.join(available)}")
+    wanted = list(dict.fromkeys([*columns, "index"]))
+    table = pa.concat_tables(pq.read_table(f, columns=wanted) for f in files)
+    order = np.argsort(column_to_numpy(table["index"]), kind="stable")
+    return {c: column_to_numpy(table[c])[order] for c in columns}
+
+
+def read_tasks(root: Path) -> dict[int, str]:
+    """task_index -> task string (lerobot keeps the strings in meta/tasks.parquet's index)."""
+    table = pq.read_table(Path(root) / "meta" / "tasks.parquet").to_pandas()
+    return {int(i): str(task) for task, i in zip(table.index, table["task_index"], strict=True)}

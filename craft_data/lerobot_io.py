@@ -1,0 +1,129 @@
+"""Writing and reading LeRobot v3.0 datasets with lerobot's own code.
+
+Two narrow accommodations of lerobot 0.6, both removable once upstream changes:
+
+- ``quiet_video_backend``: lerobot probes torchcodec on dataset creation and prints a long
+  traceback where FFmpeg's libraries are missing; our datasets hold no video, so we name the
+  pyav backend and lerobot never probes.
+- ``skip_image_embedding``: ``save_episode`` runs ``embed_images`` (a row-by-row
+  ``datasets.map``, ~90% of its time) even when a dataset has no image feature. For a dataset
+  without image or video features that map is the identity, so we skip it, and only then.
+  ``tests/test_lerobot_io.py`` checks that the files equal those of lerobot's unpatched writer.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from collections.abc import Iterator
+from pathlib import Path
+
+import datasets
+import lerobot
+import lerobot.datasets.dataset_writer as _dataset_writer
+import numpy as np
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+FPS = 80
+ROBOT_TYPE = "sawyer"
+VIDEO_BACKEND = "pyav"  # never used to decode (no video here); naming it avoids the probe
+IMAGE_DTYPES = ("image", "video")
+
+# Per-frame bookkeeping columns that describe where a frame sits in the collection.
+INDEX_COLUMNS = {
+    "variation_index": ("int64", "index of the task variation (0..49 within its task)"),
+    "meta_episode_index": ("int64", "index of the meta-episode in the dataset (unique)"),
+    "episode_in_meta": ("int64", "position of the episode inside its meta-episode"),
+}
+
+
+def _feature(dtype: str, shape: tuple[int, ...], names: list[str] | None = None) -> dict:
+    return {"dtype": dtype, "shape": shape, "names": names}
+
+
+def collection_features(state_dim: int, action_dim: int, record_actions: bool) -> dict:
+    """The LeRobot feature spec of a ``craft collect`` dataset."""
+    features = {
+        "observation.state": _feature("float32", (state_dim,)),
+        # Privileged: where the hidden goal was. For probes and analysis, never a model input.
+        "observation.goal": _feature("float32", (3,), ["x", "y", "z"]),
+    }
+    if record_actions:
+        features["action"] = _feature("float32", (action_dim,))
+    features |= {
+        "next.reward": _feature("float32", (1,)),
+        "next.done": _feature("bool", (1,)),
+        "next.success": _feature("bool", (1,)),
+    }
+    for name, (dtype, _doc) in INDEX_COLUMNS.items():
+        features[name] = _feature(dtype, (1,))
+    features["action_noise"] = _feature("float32", (1,))
+    return features
+
+
+def has_visual_features(features: dict) -> bool:
+    return any(ft["dtype"] in IMAGE_DTYPES for ft in features.values())
+
+
+@contextlib.contextmanager
+def skip_image_embedding(dataset: LeRobotDataset) -> Iterator[None]:
+    """Skip lerobot's no-op image embedding while writing a dataset without images or videos."""
+    original = _dataset_writer.embed_images
+    applies = not has_visual_features(dataset.meta.features) and lerobot.__version__.startswith(
+        "0.6."
+    )
+    if applies:
+        _dataset_writer.embed_images = lambda ep_dataset: ep_dataset
+    try:
+        yield
+    finally:
+        _dataset_writer.embed_images = original
+
+
+def create_dataset(root: Path, repo_id: str, features: dict) -> LeRobotDataset:
+    return LeRobotDataset.create(
+        repo_id, fps=FPS, features=features, root=root, robot_type=ROBOT_TYPE,
+        use_videos=False, video_backend=VIDEO_BACKEND,
+    )
+
+
+def resume_dataset(root: Path, repo_id: str) -> LeRobotDataset:
+    return LeRobotDataset.resume(repo_id, root=root, video_backend=VIDEO_BACKEND)
+
+
+def open_dataset(root: Path, repo_id: str | None = None) -> LeRobotDataset:
+    """lerobot's reader on a local copy (no network)."""
+    return LeRobotDataset(repo_id or f"local/{Path(root).name}", root=root,
+                          video_backend=VIDEO_BACKEND)
+
+
+def save_episode_arrays(
+    dataset: LeRobotDataset, task: str, columns: dict[str, np.ndarray]
+) -> None:
+    """Append one episode given as whole columns (one row per frame) through ``save_episode``.
+
+    ``columns`` holds every feature of the dataset; lerobot fills in the index columns.
+    """
+    n = len(columns["next.reward"])
+    buffer: dict = {
+        "size": n,
+        "task": [task] * n,
+        "episode_index": dataset.meta.total_episodes,
+        "index": np.arange(n),  # placeholders: lerobot overwrites both
+        "task_index": np.zeros(n, np.int64),
+        "frame_index": np.arange(n),
+        "timestamp": (np.arange(n) / dataset.fps).astype(np.float32),
+    }
+    for key, ft in dataset.meta.features.items():
+        if key in buffer:
+            continue
+        values = np.asarray(columns[key])
+        buffer[key] = values.reshape(n, *ft["shape"]).astype(ft["dtype"], copy=False)
+    with skip_image_embedding(dataset):
+        dataset.save_episode(episode_data=buffer)
+
+
+def silence_lerobot_logging() -> None:
+    """lerobot and datasets report routine work; a CLI shows its own progress instead."""
+    logging.getLogger("lerobot").setLevel(logging.ERROR)
+    datasets.disable_progress_bars()

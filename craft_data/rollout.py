@@ -1,0 +1,128 @@
+"""Scripted (or random) meta-episodes on MetaWorld task variations, recorded as arrays.
+
+A meta-episode is ``episodes`` consecutive episodes on one task variation (the paper's
+Algorithm 1). Frame t of an episode holds s_t, a_t and what the step returned:
+r_{t+1}, done_{t+1}, success_{t+1} (LeRobot's ``next.*`` convention).
+
+The scripted policy is shown the true goal (MetaWorld's ML benchmarks zero it in the
+observation, and 6 of the 15 ML-10 policies then fail); the recorded ``observation.state``
+always has the goal zeroed, as a meta-RL agent sees it, and the goal goes to its own column.
+"""
+
+from __future__ import annotations
+
+import warnings
+import zlib
+from dataclasses import dataclass
+
+import metaworld
+import numpy as np
+from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+from metaworld.policies import ENV_POLICY_MAP
+
+from craft_data.staging import stage_meta_episode
+
+GOAL_SLICE = slice(36, 39)  # the last 3 of MetaWorld's 39 observation dims
+STATE_DIM = 39
+ACTION_DIM = 4
+POLICIES = ("scripted", "random")
+
+
+@dataclass(frozen=True)
+class MetaEpisodeSpec:
+    """Everything that decides one meta-episode's frames (and nothing about who runs it)."""
+
+    index: int  # position in the collection's canonical order
+    task_name: str
+    variation_index: int
+    meta_episode: int  # 0.. --meta-episodes-1 within its variation
+    task: metaworld.Task
+    episodes: int
+    max_steps: int
+    noise: float
+    policy: str
+    seed: int
+
+    def rng_seed(self) -> np.random.SeedSequence:
+        # Keyed by what the meta-episode is, not by its position: adding tasks or variations to a
+        # collection leaves the frames of the others unchanged.
+        task_key = zlib.crc32(self.task_name.encode())
+        return np.random.SeedSequence(self.seed, spawn_key=(task_key, self.variation_index,
+                                                            self.meta_episode))
+
+
+class _EnvCache:
+    """One environment per task class per process: construction costs far more than set_task."""
+
+    def __init__(self) -> None:
+        self._envs: dict[str, object] = {}
+        self._policies: dict[str, object] = {}
+
+    def get(self, task_name: str):
+        if task_name not in self._envs:
+            self._envs[task_name] = ALL_V3_ENVIRONMENTS[task_name]()
+            self._policies[task_name] = ENV_POLICY_MAP[task_name]()
+        return self._envs[task_name], self._policies[task_name]
+
+
+_CACHE = _EnvCache()
+
+
+def run_meta_episode(spec: MetaEpisodeSpec) -> dict[str, np.ndarray]:
+    """Run ``spec`` and return its frames as arrays of length episodes x max_steps.
+
+    Keys: ``observation.state`` (N, 39) float32 with the goal zeroed, ``observation.goal``
+    (N, 3), ``action`` (N, 4), ``next.reward`` (N,), ``next.done`` (N,), ``next.success`` (N,),
+    ``episode_in_meta`` (N,) and ``frame_index`` (N,).
+    """
+    env, policy = _CACHE.get(spec.task_name)
+    env.set_task(spec.task)
+    env.max_path_length = max(env.max_path_length, spec.max_steps)
+    seeds = spec.rng_seed()
+    rng = np.random.default_rng(seeds)
+    reset_seeds = seeds.generate_state(spec.episodes)
+
+    n = spec.episodes * spec.max_steps
+    out = {
+        "observation.state": np.empty((n, STATE_DIM), np.float32),
+        "observation.goal": np.empty((n, 3), np.float32),
+        "action": np.empty((n, ACTION_DIM), np.float32),
+        "next.reward": np.empty(n, np.float32),
+        "next.done": np.zeros(n, bool),
+        "next.success": np.empty(n, bool),
+        "episode_in_meta": np.repeat(np.arange(spec.episodes), spec.max_steps),
+        "frame_index": np.tile(np.arange(spec.max_steps), spec.episodes),
+    }
+    with warnings.catch_warnings():
+        # MetaWorld's policies warn that their gains exceed the action bounds (the env clips).
+        warnings.simplefilter("ignore", UserWarning)
+        i = 0
+        for episode in range(spec.episodes):
+            obs, _ = env.reset(seed=int(reset_seeds[episode]))
+            goal = np.asarray(env._get_pos_goal(), np.float32)
+            for _ in range(spec.max_steps):
+                if spec.policy == "random":
+                    action = rng.uniform(-1.0, 1.0, ACTION_DIM)
+                else:
+                    privileged = obs.copy()
+                    privileged[GOAL_SLICE] = goal
+                    action = policy.get_action(privileged)
+                    if spec.noise > 0:
+                        action = action + rng.normal(0.0, spec.noise, ACTION_DIM)
+                action = np.clip(action, -1.0, 1.0).astype(np.float32)
+                out["observation.state"][i] = obs
+                out["observation.goal"][i] = goal
+                out["action"][i] = action
+                obs, reward, _terminated, _truncated, info = env.step(action)
+                out["next.reward"][i] = reward
+                out["next.success"][i] = bool(info["success"])
+                i += 1
+            out["next.done"][i - 1] = True
+    out["observation.state"][:, GOAL_SLICE] = 0.0
+    return out
+
+
+def simulate_and_stage(root, spec: MetaEpisodeSpec) -> int:
+    """Worker entry point: run ``spec`` and stage it in the collection at ``root``."""
+    stage_meta_episode(root, spec.index, run_meta_episode(spec))
+    return spec.index

@@ -1,0 +1,240 @@
+"""``craft collect``: scripted MetaWorld meta-episodes into a LeRobot v3.0 dataset.
+
+Workers (separate processes) simulate meta-episodes and stage them; this process appends them
+to the dataset in canonical order (task, variation, meta-episode), so the frames depend only on
+the settings and the seed, never on ``workers``. See ``craft_data.collection_store`` for how a
+killed collection resumes.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import shutil
+import time
+from concurrent.futures import Future, ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from craft_data.benchmarks import (
+    MULTI_TASK_BENCHMARKS,
+    VARIATIONS_PER_TASK,
+    TaskVariations,
+    load_benchmark,
+    validate_benchmark,
+)
+from craft_data.collection_store import (
+    CollectionError,
+    CollectionStore,
+    collection_status,
+    read_settings,
+)
+from craft_data.lerobot_io import collection_features, silence_lerobot_logging
+from craft_data.rollout import (
+    ACTION_DIM,
+    POLICIES,
+    STATE_DIM,
+    MetaEpisodeSpec,
+    simulate_and_stage,
+)
+from craft_data.staging import load_staged
+from pipelines.progress import FrameProgress
+
+# Settings that decide a collection's content; a resume must match them exactly.
+IDENTITY_FIELDS = ("benchmark", "split", "variations", "meta_episodes", "episodes_per_meta",
+                   "max_steps", "noise", "policy", "record_actions", "seed")
+
+
+@dataclass
+class CollectConfig:
+    out: Path
+    benchmark: str = "ML10"  # ML10, ML45, MT50, a task name (ML1) or several, comma-separated
+    split: str = "all"  # train, test or all
+    variations: int = 50  # the first N of each task's 50 parametric variations
+    meta_episodes: int = 1  # meta-episodes per variation
+    episodes_per_meta: int = 10  # n_H: consecutive episodes on one variation
+    max_steps: int = 500  # steps per episode (MetaWorld's horizon)
+    noise: tuple[float, ...] = (0.0,)  # action-noise std per meta-episode, cycled
+    policy: str = "scripted"  # scripted (sees the true goal) or random
+    record_actions: bool = True
+    workers: int = 2
+    seed: int = 0
+    resume: bool = False
+    commit_every_frames: int = 100_000  # how much written work a kill can cost (never re-run)
+    repo_id: str = field(default="")
+
+    def __post_init__(self) -> None:
+        self.out = Path(self.out)
+        self.noise = tuple(float(x) for x in self.noise)
+        for name in self.benchmark_names():
+            validate_benchmark(name, self.split)
+        names = self.benchmark_names()
+        if len(names) > 1 and any(n in MULTI_TASK_BENCHMARKS for n in names):
+            raise ValueError("a comma-separated --benchmark takes task names only, "
+                             f"not {', '.join(MULTI_TASK_BENCHMARKS)}")
+        if not 1 <= self.variations <= VARIATIONS_PER_TASK:
+            raise ValueError(f"--variations must be in 1..{VARIATIONS_PER_TASK}, "
+                             f"got {self.variations}")
+        for name, value in (("--meta-episodes", self.meta_episodes),
+                            ("--episodes-per-meta", self.episodes_per_meta),
+                            ("--max-steps", self.max_steps), ("--workers", self.workers),
+                            ("--commit-every", self.commit_every_frames)):
+            if value < 1:
+                raise ValueError(f"{name} must be at least 1, got {value}")
+        if not self.noise:
+            raise ValueError("--noise needs at least one value")
+        if any(x < 0 or not np.isfinite(x) for x in self.noise):
+            raise ValueError(f"--noise values must be finite and >= 0, got {list(self.noise)}")
+        if self.policy not in POLICIES:
+            raise ValueError(f"unknown --policy {self.policy!r}; valid: {', '.join(POLICIES)}")
+        if not self.repo_id:
+            self.repo_id = f"local/{self.out.name}"
+
+    def benchmark_names(self) -> list[str]:
+        return [n.strip() for n in self.benchmark.split(",")]
+
+    def identity(self) -> dict:
+        d = asdict(self)
+        d["noise"] = list(self.noise)
+        return {k: d[k] for k in IDENTITY_FIELDS}
+
+    def flags(self) -> str:
+        """The ``craft collect`` flags that reproduce this collection (OUT and --workers aside)."""
+        noise = ",".join(f"{x:g}" for x in self.noise)
+        flags = (f"--benchmark {self.benchmark} --split {self.split} --variations {self.variations}"
+                 f" --meta-episodes {self.meta_episodes} --episodes-per-meta "
+                 f"{self.episodes_per_meta} --max-steps {self.max_steps} --noise {noise}"
+                 f" --policy {self.policy} --seed {self.seed}")
+        if not self.record_actions:
+            flags += " --no-actions"
+        return flags
+
+
+@dataclass(frozen=True)
+class CollectResult:
+    root: Path
+    meta_episodes: int  # written by this call (0 if it was already complete)
+    frames: int
+    seconds: float
+
+    @property
+    def frames_per_s(self) -> float:
+        return self.frames / self.seconds if self.seconds > 0 else 0.0
+
+
+def meta_episode_specs(config: CollectConfig, tasks: list[TaskVariations]) -> list[MetaEpisodeSpec]:
+    """Every meta-episode of the collection, in canonical order."""
+    specs = []
+    for task in tasks:
+        for v, variation in enumerate(task.variations):
+            for m in range(config.meta_episodes):
+                index = len(specs)
+                specs.append(MetaEpisodeSpec(
+                    index=index, task_name=task.name,
+                    variation_index=task.first_variation_index + v, meta_episode=m,
+                    task=variation, episodes=config.episodes_per_meta,
+                    max_steps=config.max_steps, noise=config.noise[index % len(config.noise)],
+                    policy=config.policy, seed=config.seed))
+    return specs
+
+
+def load_tasks(config: CollectConfig) -> list[TaskVariations]:
+    tasks = []
+    for name in config.benchmark_names():
+        tasks += load_benchmark(name, config.split, config.variations, config.seed)
+    return tasks
+
+
+def collection_settings(config: CollectConfig, tasks: list[TaskVariations]) -> dict:
+    """What ``meta/craft_collection.json`` records: the identity plus what it implies."""
+    return {
+        **config.identity(),
+        "tasks": {t.name: t.split for t in tasks},
+        "total_meta_episodes": len(tasks) * config.variations * config.meta_episodes,
+        "collect_flags": config.flags(),
+        "observation_note": "observation.state has the goal (dims 36-38) zeroed; "
+                            "observation.goal is privileged and never a model input",
+    }
+
+
+def _split_episodes(spec: MetaEpisodeSpec, arrays: dict[str, np.ndarray],
+                    record_actions: bool) -> list[dict[str, np.ndarray]]:
+    n = len(arrays["next.reward"])
+    arrays = dict(arrays)
+    if not record_actions:
+        arrays.pop("action")
+    arrays["variation_index"] = np.full(n, spec.variation_index, np.int64)
+    arrays["meta_episode_index"] = np.full(n, spec.index, np.int64)
+    arrays["action_noise"] = np.full(n, spec.noise, np.float32)
+    arrays.pop("frame_index")
+    steps = spec.max_steps
+    return [{k: v[e * steps:(e + 1) * steps] for k, v in arrays.items()}
+            for e in range(spec.episodes)]
+
+
+def open_store(config: CollectConfig, tasks: list[TaskVariations]) -> CollectionStore | None:
+    """Create the collection, or recover it for ``--resume`` (None: it is already complete).
+
+    Every refusal happens before anything is written.
+    """
+    settings = collection_settings(config, tasks)
+    building = config.out.with_name(f".{config.out.name}.craft-creating")
+    if not config.out.exists():
+        shutil.rmtree(building, ignore_errors=True)  # a collection killed while being created
+        features = collection_features(STATE_DIM, ACTION_DIM, config.record_actions)
+        return CollectionStore.create(config.out, config.repo_id, features, settings,
+                                      config.commit_every_frames)
+    existing = read_settings(config.out)
+    if existing is None:
+        raise CollectionError(f"{config.out} exists and is not a craft collection; "
+                              "choose another OUT")
+    if not config.resume:
+        raise CollectionError(f"{config.out} exists; pass --resume to continue that collection, "
+                              "or choose another OUT")
+    differing = [k for k in (*IDENTITY_FIELDS, "tasks") if existing.get(k) != settings[k]]
+    if differing:
+        shown = ", ".join(f"{k} {existing.get(k)!r} (asked {settings[k]!r})" for k in differing)
+        raise CollectionError(f"{config.out} was collected with other settings: {shown}")
+    if collection_status(config.out).complete:
+        return None
+    return CollectionStore.recover(config.out, config.repo_id, config.commit_every_frames)
+
+
+def collect(config: CollectConfig, show_progress: bool = True) -> CollectResult:
+    """Run (or resume) a collection; return what this call wrote."""
+    silence_lerobot_logging()
+    tasks = load_tasks(config)
+    store = open_store(config, tasks)
+    if store is None:
+        return CollectResult(config.out, 0, 0, 0.0)
+    specs = meta_episode_specs(config, tasks)
+    frames_per_meta = config.episodes_per_meta * config.max_steps
+    start = time.perf_counter()
+    first = store.written
+    if first == len(specs):  # killed after the last append, before the clean-up
+        store.complete()
+        return CollectResult(config.out, 0, 0, 0.0)
+
+    staged = store.staged()
+    context = multiprocessing.get_context("spawn")  # no inherited torch/lerobot state in workers
+    with ProcessPoolExecutor(config.workers, mp_context=context) as pool, FrameProgress(
+        total_frames=len(specs) * frames_per_meta, done_frames=first * frames_per_meta,
+        episodes_per_item=config.episodes_per_meta, enabled=show_progress,
+        description="collect",
+    ) as progress:
+        futures: dict[int, Future] = {
+            s.index: pool.submit(simulate_and_stage, config.out, s)
+            for s in specs[first:] if s.index not in staged
+        }
+        for spec in specs[first:]:
+            if spec.index in futures:
+                futures.pop(spec.index).result()
+            arrays = load_staged(config.out, spec.index)
+            store.append(spec.index, spec.task_name,
+                         _split_episodes(spec, arrays, config.record_actions),
+                         final=spec.index == len(specs) - 1)
+            progress.advance(frames_per_meta)
+    seconds = time.perf_counter() - start
+    written = len(specs) - first
+    return CollectResult(config.out, written, written * frames_per_meta, seconds)

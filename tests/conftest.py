@@ -1,0 +1,35 @@
+"""Shared fixtures: small real collections made once per test session."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def run_craft(*args: str, check: bool = True, **kwargs) -> subprocess.CompletedProcess:
+    """The real ``craft`` command in a fresh process (exit codes, kills, spawn workers)."""
+    result = subprocess.run([sys.executable, "-m", "cli.main", *map(str, args)], cwd=REPO,
+                            capture_output=True, text=True, **kwargs)
+    if check and result.returncode != 0:
+        raise AssertionError(f"craft {' '.join(map(str, args))} exited {result.returncode}:\n"
+                             f"{result.stdout}\n{result.stderr}")
+    return result
+
+
+# 2 tasks x 1 variation x 1 meta-episode x 2 episodes of 40 steps: the issue's small collection.
+SMALL = dict(benchmark="reach-v3,push-v3", split="train", variations=1, meta_episodes=1,
+             episodes_per_meta=2, max_steps=40, seed=0)
+
+
+@pytest.fixture(scope="session")
+def small_collection(tmp_path_factory) -> Path:
+    from pipelines.collect import CollectConfig, collect
+
+    out = tmp_path_factory.mktemp("collections") / "small"
+    collect(CollectConfig(out=out, workers=2, **SMALL), show_progress=False)
+    return out
