@@ -8,7 +8,8 @@ Two narrow accommodations of lerobot 0.6, both removable once upstream changes:
 - ``skip_image_embedding``: ``save_episode`` runs ``embed_images`` (a row-by-row
   ``datasets.map``, ~90% of its time) even when a dataset has no image feature. For a dataset
   without image or video features that map is the identity, so we skip it, and only then.
-  ``tests/test_lerobot_io.py`` checks that the files equal those of lerobot's unpatched writer.
+  ``tests/test_lerobot_io.py`` checks that the files equal those of lerobot's unpatched writer
+  (but for the datasets cache fingerprint that the skipped map stamps into the metadata).
 """
 
 from __future__ import annotations
@@ -112,7 +113,7 @@ def save_episode_arrays(
         "index": np.arange(n),  # placeholders: lerobot overwrites both
         "task_index": np.zeros(n, np.int64),
         "frame_index": np.arange(n),
-        "timestamp": (np.arange(n) / dataset.fps).astype(np.float32),
+        "timestamp": np.arange(n) / dataset.fps,  # float64, as add_frame gives it (stats)
     }
     for key, ft in dataset.meta.features.items():
         if key in buffer:

@@ -33,7 +33,9 @@ def staged_indices(root: Path) -> list[int]:
 def stage_meta_episode(root: Path, index: int, arrays: dict[str, np.ndarray]) -> None:
     """Write, then rename: a reader sees the whole file or none of it."""
     path = staging_path(root, index)
-    tmp = path.with_name(path.stem + ".tmp.npz")
+    # Unique per process: a worker orphaned by a killed collection may still be finishing the
+    # same meta-episode as a worker of the resumed one (same content, harmless rename).
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
     with open(tmp, "wb") as f:
         np.savez(f, **arrays)
     os.replace(tmp, path)
