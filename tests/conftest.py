@@ -21,6 +21,15 @@ def run_craft(*args: str, check: bool = True, **kwargs) -> subprocess.CompletedP
     return result
 
 
+def invoke_craft(*args: str):
+    """The ``craft`` app in this process (fast): exit code, stdout and stderr apart."""
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
 # 2 tasks x 1 variation x 1 meta-episode x 2 episodes of 40 steps: the issue's small collection.
 SMALL = dict(benchmark="reach-v3,push-v3", split="train", variations=1, meta_episodes=1,
              episodes_per_meta=2, max_steps=40, seed=0)

@@ -8,7 +8,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from conftest import SMALL, run_craft
+from conftest import SMALL, invoke_craft, run_craft
 
 from craft_data.frames import data_files, read_columns
 from craft_data.lerobot_io import open_dataset
@@ -102,7 +102,7 @@ def test_info_json(small_collection):
     assert info["tasks"]["reach-v3"]["episodes"] == 2
     assert info["tasks"]["reach-v3"]["mean_return"] == pytest.approx(reach, rel=1e-5)
     assert 0.0 <= info["tasks"]["push-v3"]["success_rate"] <= 1.0
-    text = run_craft("info", small_collection).stdout
+    text = invoke_craft("info", small_collection).stdout
     assert "reach-v3" in text and "4 episodes" in text
 
 
@@ -118,8 +118,8 @@ def test_info_json(small_collection):
 ])
 def test_bad_input_is_one_line_exit_2_nothing_written(tmp_path, args, message):
     out = tmp_path / "out"
-    result = run_craft("collect", out, "--benchmark", "reach-v3", *args, check=False)
-    assert result.returncode == 2, result.stderr
+    result = invoke_craft("collect", out, "--benchmark", "reach-v3", *args)
+    assert result.exit_code == 2, result.output
     assert message in result.stderr and "Traceback" not in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
     assert not out.exists() and list(tmp_path.iterdir()) == []
@@ -129,16 +129,16 @@ def test_existing_out_is_refused(tmp_path, small_collection):
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("mine")
-    result = run_craft("collect", foreign, "--benchmark", "reach-v3", check=False)
-    assert result.returncode == 2 and "not a craft collection" in result.stderr
+    result = invoke_craft("collect", foreign, "--benchmark", "reach-v3")
+    assert result.exit_code == 2 and "not a craft collection" in result.stderr
     assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]
 
     before = sorted(p.relative_to(small_collection) for p in small_collection.rglob("*"))
     args = ["collect", small_collection, "--benchmark", SMALL["benchmark"], "--split", "train",
             "--variations", "1", "--episodes-per-meta", "2", "--max-steps", "40"]
-    result = run_craft(*args, check=False)
-    assert result.returncode == 2 and "--resume" in result.stderr
-    result = run_craft(*args[:-1], "50", "--resume", check=False)
-    assert result.returncode == 2 and "max_steps 40 (asked 50)" in result.stderr
-    assert run_craft(*args, "--resume").stdout.strip().endswith("already complete")
+    result = invoke_craft(*args)
+    assert result.exit_code == 2 and "--resume" in result.stderr
+    result = invoke_craft(*args[:-1], "50", "--resume")
+    assert result.exit_code == 2 and "max_steps 40 (asked 50)" in result.stderr
+    assert invoke_craft(*args, "--resume").stdout.strip().endswith("already complete")
     assert sorted(p.relative_to(small_collection) for p in small_collection.rglob("*")) == before

@@ -1,0 +1,89 @@
+"""Collection throughput: the plain scripted loop against ``craft collect``, in one run.
+
+The plain loop is what the simulator and the scripted policy cost alone (``env.step`` +
+``policy.get_action`` with the goal filled in, nothing recorded or written); ``craft collect``
+adds recording, staging and lerobot's writer, and runs the simulation in worker processes.
+Goals: ``--workers 1`` at least 0.9 of the plain loop, ``--workers 2`` at least 1.7 times it.
+
+    .venv/bin/python bench/collect_throughput.py --variations 3 --episodes 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+from metaworld.policies import ENV_POLICY_MAP
+
+from craft_data.benchmarks import load_benchmark
+from craft_data.rollout import GOAL_SLICE
+from pipelines.collect import CollectConfig, collect
+
+
+def plain_loop(tasks, episodes: int, max_steps: int) -> tuple[int, float]:
+    start = time.perf_counter()
+    frames = 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        for task in tasks:
+            env = ALL_V3_ENVIRONMENTS[task.name]()
+            policy = ENV_POLICY_MAP[task.name]()
+            for variation in task.variations:
+                env.set_task(variation)
+                for episode in range(episodes):
+                    obs, _ = env.reset(seed=episode)
+                    goal = env._get_pos_goal()
+                    for _ in range(max_steps):
+                        privileged = obs.copy()
+                        privileged[GOAL_SLICE] = goal
+                        obs, *_ = env.step(np.clip(policy.get_action(privileged), -1, 1))
+                        frames += 1
+    return frames, time.perf_counter() - start
+
+
+def timed_collect(out: Path, workers: int, args) -> tuple[int, float]:
+    config = CollectConfig(out=out, benchmark=args.benchmark, split="all",
+                           variations=args.variations, episodes_per_meta=args.episodes,
+                           max_steps=args.max_steps, workers=workers, seed=args.seed)
+    start = time.perf_counter()
+    result = collect(config, show_progress=False)
+    return result.frames, time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--benchmark", default="ML10")
+    parser.add_argument("--variations", type=int, default=3)
+    parser.add_argument("--episodes", type=int, default=3, help="episodes per meta-episode")
+    parser.add_argument("--max-steps", type=int, default=500)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+
+    tasks = load_benchmark(args.benchmark, "all", args.variations, args.seed)  # built once
+    rows = [("plain loop (1 process)", *plain_loop(tasks, args.episodes, args.max_steps))]
+    tmp = Path(tempfile.mkdtemp(prefix="craft-bench-"))
+    try:
+        for workers in (1, 2):
+            rows.append((f"craft collect --workers {workers}",
+                         *timed_collect(tmp / f"w{workers}", workers, args)))
+    finally:
+        shutil.rmtree(tmp)
+
+    base = rows[0][1] / rows[0][2]
+    print(f"workload: {args.benchmark}, {len(tasks)} tasks x {args.variations} variations x "
+          f"{args.episodes} episodes x {args.max_steps} steps = {rows[0][1]:,} frames")
+    print(f"{'':28} {'frames':>9} {'seconds':>8} {'frames/s':>9} {'vs plain':>9}")
+    for name, frames, seconds in rows:
+        rate = frames / seconds
+        print(f"{name:28} {frames:>9,} {seconds:>8.1f} {rate:>9,.0f} {rate / base:>9.2f}")
+    print("goals: --workers 1 >= 0.90 x plain, --workers 2 >= 1.70 x plain")
+
+
+if __name__ == "__main__":
+    main()
