@@ -4,12 +4,14 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DEMO := runs/demo
 
-# Python 3.12 or 3.13 (lerobot 0.6 needs >= 3.12): from PATH, else any that pyenv has.
+# Python 3.12 (lerobot 0.6 needs >= 3.12; 3.12 is what is tested) or 3.13: from PATH, else from
+# pyenv, 3.12 first.
 PYTHON ?= $(shell for p in python3.12 python3.13 python3; do \
 	  command -v $$p >/dev/null 2>&1 && $$p -c 'import sys; sys.exit(sys.version_info[:2] not in ((3,12),(3,13)))' 2>/dev/null \
 	  && { command -v $$p; exit 0; }; done; \
 	if command -v pyenv >/dev/null 2>&1; then \
-	  v=$$(pyenv versions --bare 2>/dev/null | grep -E '^3\.1[23]\.[0-9]+$$' | tail -n 1); \
+	  v=$$(pyenv versions --bare 2>/dev/null | grep -E '^3\.1[23]\.[0-9]+$$' | sort -t. -k2,2n -k3,3n \
+	    | awk -F. '$$2 == 12 { v12 = $$0 } { any = $$0 } END { print (v12 != "" ? v12 : any) }'); \
 	  [ -n "$$v" ] && echo "$$(pyenv root)/versions/$$v/bin/python3"; fi)
 
 .PHONY: setup test lint demo clean

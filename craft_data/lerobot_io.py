@@ -1,13 +1,16 @@
 """Writing and reading LeRobot v3.0 datasets with lerobot's own code.
 
-Two narrow accommodations of lerobot 0.6, both removable once upstream changes:
+Narrow accommodations of lerobot 0.6, each removable once upstream changes:
 
-- ``quiet_video_backend``: lerobot probes torchcodec on dataset creation and prints a long
-  traceback where FFmpeg's libraries are missing; our datasets hold no video, so we name the
-  pyav backend and lerobot never probes.
-- ``skip_image_embedding``: ``save_episode`` runs ``embed_images`` (a row-by-row
-  ``datasets.map``, ~90% of its time) even when a dataset has no image feature. For a dataset
-  without image or video features that map is the identity, so we skip it, and only then.
+- ``VIDEO_BACKEND``: lerobot probes torchcodec on dataset creation and prints a long traceback
+  where FFmpeg's libraries are missing; our datasets hold no video, so we name the pyav backend
+  and lerobot never probes.
+- ``fast_state_only_writes``, for datasets without image or video features only, and only on
+  lerobot 0.6.x (the version whose code was profiled):
+  ``save_episode`` runs ``embed_images`` (a row-by-row ``datasets.map``, ~90% of its time) even
+  when there is no image feature, where that map is the identity: we skip it. It also looks up
+  the task index of every frame in a pandas frame (~20% of what remains): we memoise the
+  lookup per dataset (a task's index never changes once given).
   ``tests/test_lerobot_io.py`` checks that the files equal those of lerobot's unpatched writer
   (but for the datasets cache fingerprint that the skipped map stamps into the metadata).
 """
@@ -66,15 +69,36 @@ def has_visual_features(features: dict) -> bool:
     return any(ft["dtype"] in IMAGE_DTYPES for ft in features.values())
 
 
+def fast_writes_apply(dataset: LeRobotDataset) -> bool:
+    return not has_visual_features(dataset.meta.features) and lerobot.__version__.startswith(
+        "0.6.")
+
+
+def _memoised_task_index(meta) -> None:
+    if getattr(meta, "_craft_task_index_memo", None) is not None:
+        return
+    lookup = meta.get_task_index
+    memo: dict[str, int] = {}
+
+    def get_task_index(task: str) -> int | None:
+        if task not in memo:
+            index = lookup(task)
+            if index is None:
+                return None  # not yet added: ask again next time
+            memo[task] = index
+        return memo[task]
+
+    meta.get_task_index = get_task_index
+    meta._craft_task_index_memo = memo
+
+
 @contextlib.contextmanager
-def skip_image_embedding(dataset: LeRobotDataset) -> Iterator[None]:
-    """Skip lerobot's no-op image embedding while writing a dataset without images or videos."""
+def fast_state_only_writes(dataset: LeRobotDataset) -> Iterator[None]:
+    """lerobot's writer without its no-op costs, for a dataset without images or videos."""
     original = _dataset_writer.embed_images
-    applies = not has_visual_features(dataset.meta.features) and lerobot.__version__.startswith(
-        "0.6."
-    )
-    if applies:
+    if fast_writes_apply(dataset):
         _dataset_writer.embed_images = lambda ep_dataset: ep_dataset
+        _memoised_task_index(dataset.meta)
     try:
         yield
     finally:
@@ -120,7 +144,7 @@ def save_episode_arrays(
             continue
         values = np.asarray(columns[key])
         buffer[key] = values.reshape(n, *ft["shape"]).astype(ft["dtype"], copy=False)
-    with skip_image_embedding(dataset):
+    with fast_state_only_writes(dataset):
         dataset.save_episode(episode_data=buffer)
 
 

@@ -14,7 +14,7 @@ from craft_data.lerobot_io import (
     create_dataset,
     open_dataset,
     save_episode_arrays,
-    skip_image_embedding,
+    fast_state_only_writes,
 )
 
 
@@ -72,12 +72,14 @@ def test_fast_path_only_without_images(tmp_path):
     with_images = create_dataset(tmp_path / "img", "local/img", {
         "observation.image": {"dtype": "image", "shape": (8, 8, 3), "names": None},
         "next.reward": {"dtype": "float32", "shape": (1,), "names": None}})
-    with skip_image_embedding(with_images):
+    with fast_state_only_writes(with_images):
         assert dataset_writer.embed_images is original
+    assert "get_task_index" not in vars(with_images.meta)
     states_only = create_dataset(tmp_path / "st", "local/st", collection_features(39, 4, False))
-    with skip_image_embedding(states_only):
+    with fast_state_only_writes(states_only):
         assert dataset_writer.embed_images is not original
     assert dataset_writer.embed_images is original
+    assert "get_task_index" in vars(states_only.meta)
 
 
 def test_pyarrow_columns_match_lerobots_reader(tmp_path):
