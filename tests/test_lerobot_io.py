@@ -12,9 +12,9 @@ from craft_data.frames import data_files, read_columns
 from craft_data.lerobot_io import (
     collection_features,
     create_dataset,
+    fast_state_only_writes,
     open_dataset,
     save_episode_arrays,
-    fast_state_only_writes,
 )
 
 

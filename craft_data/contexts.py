@@ -1,0 +1,239 @@
+"""Training contexts from LeRobot datasets: frames as contiguous arrays, grouped into contexts.
+
+A context is what the belief model reads in one go: a meta-episode (consecutive episodes sharing a
+``meta_episode_index``, as ``craft collect`` writes them) or, for a dataset without meta-episode
+columns, one episode. Frames are read with pyarrow (``craft_data.frames``), never one by one, and
+only the columns named, so image and video columns are never decoded.
+
+Frame t holds s_t and ``next.reward`` r_{t+1} (LeRobot's convention); ``resets[t]`` says s_t is
+the first state of an episode; ``episode_last[t]`` says the pair (t, t+1) crosses an episode
+boundary and is no transition (its reward is still r_{t+1} of the episode's last step).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from craft_data.frames import read_columns, read_info, read_tasks
+from craft_data.hub import resolve_dataset
+
+DEFAULT_STATE_KEY = "observation.state"
+DEFAULT_REWARD_KEY = "next.reward"
+ACTION_KEY = "action"
+GOAL_KEY = "observation.goal"
+
+
+@dataclass
+class ContextData:
+    """Every frame of the datasets read, in order, with context and episode structure."""
+
+    states: np.ndarray  # (N, S) float32
+    next_rewards: np.ndarray  # (N,) float32, r_{t+1}
+    resets: np.ndarray  # (N,) bool: first frame of an episode
+    episode_last: np.ndarray  # (N,) bool: last frame of an episode
+    context_starts: np.ndarray  # (C,) int64, first frame of each context
+    context_lengths: np.ndarray  # (C,) int64
+    context_tasks: list[str]  # (C,) task name of each context
+    context_groups: np.ndarray  # (C,) int64: contexts of one task variation share a group
+    actions: np.ndarray | None = None  # (N, A) float32 where the datasets have them
+    goals: np.ndarray | None = None  # (N, 3): privileged, for probes only
+    sources: list[str] = field(default_factory=list)
+
+    @property
+    def state_dim(self) -> int:
+        return self.states.shape[1]
+
+    @property
+    def action_dim(self) -> int | None:
+        return None if self.actions is None else self.actions.shape[1]
+
+    @property
+    def num_contexts(self) -> int:
+        return len(self.context_starts)
+
+    @property
+    def max_context_len(self) -> int:
+        return int(self.context_lengths.max())
+
+    def split_by_group(self, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """Context indices (train, val) with whole task variations held out for validation."""
+        groups = np.unique(self.context_groups)
+        rng = np.random.default_rng(seed)
+        n_val = int(round(len(groups) * val_fraction))
+        if val_fraction > 0 and n_val == 0 and len(groups) > 1:
+            n_val = 1
+        val_groups = rng.permutation(groups)[:n_val]
+        is_val = np.isin(self.context_groups, val_groups)
+        return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+
+    def frame_indices(self, contexts: np.ndarray) -> np.ndarray:
+        return np.concatenate([np.arange(self.context_starts[c],
+                                         self.context_starts[c] + self.context_lengths[c])
+                               for c in contexts]) if len(contexts) else np.zeros(0, np.int64)
+
+
+@dataclass(frozen=True)
+class Normalization:
+    """Statistics that the belief model normalises its inputs with (stored in its checkpoint)."""
+
+    state_mean: np.ndarray
+    state_std: np.ndarray
+    reward_mean: float
+    reward_std: float
+
+    @classmethod
+    def of(cls, data: ContextData, contexts: np.ndarray) -> Normalization:
+        frames = data.frame_indices(contexts)
+        states = data.states[frames].astype(np.float64)
+        rewards = data.next_rewards[frames].astype(np.float64)
+        # constant dims (the zeroed goal) keep std 1: normalising them must not divide by zero
+        std = states.std(0)
+        std[std < 1e-6] = 1.0
+        reward_std = float(rewards.std()) if rewards.std() > 1e-6 else 1.0
+        return cls(states.mean(0).astype(np.float32), std.astype(np.float32),
+                   float(rewards.mean()), reward_std)
+
+
+@dataclass
+class Batch:
+    """Padded windows of contexts, numpy arrays of shape (B, T, ...)."""
+
+    states: np.ndarray  # (B, T, S)
+    next_rewards: np.ndarray  # (B, T)
+    resets: np.ndarray  # (B, T) bool; a window starts with a reset (a context start)
+    target_mask: np.ndarray  # (B, T) bool: frame t -> t+1 is a transition inside the window
+    valid: np.ndarray  # (B, T) bool: real frame, not padding
+    actions: np.ndarray | None = None  # (B, T, A)
+
+
+def _check_finite(name: str, values: np.ndarray, episode_index: np.ndarray, source: str) -> None:
+    bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
+    if bad.any():
+        episodes = np.unique(episode_index[bad])
+        raise ValueError(f"{source}: {name} has NaN or infinite values in episode "
+                         f"{episodes[0]}" + (f" (and {len(episodes) - 1} more)"
+                                             if len(episodes) > 1 else ""))
+
+
+def load_contexts(
+    datasets: list[str | Path],
+    state_key: str = DEFAULT_STATE_KEY,
+    reward_key: str = DEFAULT_REWARD_KEY,
+    with_actions: bool = False,
+    with_goals: bool = False,
+) -> ContextData:
+    """Read ``datasets`` (local directories or hub repo ids) into one :class:`ContextData`.
+
+    ``with_actions`` requires the ``action`` column in every dataset (models that decode states
+    from actions). ``with_goals`` reads ``observation.goal`` where present (probes).
+    """
+    parts = []
+    group_offset = 0
+    for name in datasets:
+        root = resolve_dataset(name)
+        features = read_info(root)["features"]
+        for key in (state_key, reward_key):
+            if key not in features:
+                raise ValueError(f"{name} has no column {key!r}; its columns are: "
+                                 f"{', '.join(features)}")
+        if with_actions and ACTION_KEY not in features:
+            raise ValueError(f"{name} has no {ACTION_KEY!r} column, which this model needs; "
+                             f"its columns are: {', '.join(features)}")
+        optional = [k for k in ("next.done", "meta_episode_index", "variation_index")
+                    if k in features]
+        if with_goals and GOAL_KEY in features:
+            optional.append(GOAL_KEY)
+        columns = [state_key, reward_key, "episode_index", "task_index", *optional]
+        if with_actions:
+            columns.append(ACTION_KEY)
+        cols = read_columns(root, columns)
+        episode = cols["episode_index"].reshape(-1)
+        _check_finite(state_key, cols[state_key], episode, str(name))
+        _check_finite(reward_key, cols[reward_key], episode, str(name))
+        tasks = read_tasks(root)
+        parts.append((str(name), cols, episode, tasks, group_offset))
+        group_offset += int(episode.max()) + 1
+
+    state_dims = {p[1][state_key].shape[1] for p in parts}
+    if len(state_dims) > 1:
+        raise ValueError(f"the datasets' {state_key} sizes differ: {sorted(state_dims)}")
+    return _assemble(parts, state_key, reward_key, with_actions, with_goals)
+
+
+def _assemble(parts, state_key, reward_key, with_actions, with_goals) -> ContextData:
+    states, rewards, resets, lasts, actions, goals = [], [], [], [], [], []
+    starts, lengths, ctx_tasks, ctx_groups = [], [], [], []
+    offset = 0
+    for _source, cols, episode, tasks, group_offset in parts:
+        n = len(episode)
+        reset = np.ones(n, bool)
+        reset[1:] = episode[1:] != episode[:-1]
+        if "next.done" in cols:  # a done inside an episode also ends it
+            reset[1:] |= cols["next.done"].reshape(-1)[:-1].astype(bool)
+        last = np.roll(reset, -1)
+        last[-1] = True
+        if "meta_episode_index" in cols:
+            context_id = cols["meta_episode_index"].reshape(-1)
+        else:
+            context_id = np.cumsum(reset)
+        context_start = np.flatnonzero(np.r_[True, context_id[1:] != context_id[:-1]])
+        context_len = np.diff(np.r_[context_start, n])
+        task_index = cols["task_index"].reshape(-1)
+        if "variation_index" in cols:  # hold out whole task variations
+            keys = task_index * 1_000_003 + cols["variation_index"].reshape(-1)
+            _, group = np.unique(keys[context_start], return_inverse=True)
+        else:  # nothing says which contexts share a variation: each is its own
+            group = np.arange(len(context_start))
+        states.append(cols[state_key].astype(np.float32, copy=False))
+        rewards.append(cols[reward_key].reshape(-1).astype(np.float32, copy=False))
+        resets.append(reset)
+        lasts.append(last)
+        if with_actions:
+            actions.append(cols[ACTION_KEY].astype(np.float32, copy=False))
+        if with_goals:
+            goals.append(cols[GOAL_KEY].astype(np.float32, copy=False) if GOAL_KEY in cols
+                         else np.full((n, 3), np.nan, np.float32))
+        starts.append(context_start + offset)
+        lengths.append(context_len)
+        ctx_tasks += [tasks.get(int(t), str(t)) for t in task_index[context_start]]
+        ctx_groups.append(group + group_offset)
+        offset += n
+    return ContextData(
+        states=np.concatenate(states), next_rewards=np.concatenate(rewards),
+        resets=np.concatenate(resets), episode_last=np.concatenate(lasts),
+        context_starts=np.concatenate(starts).astype(np.int64),
+        context_lengths=np.concatenate(lengths).astype(np.int64), context_tasks=ctx_tasks,
+        context_groups=np.concatenate(ctx_groups).astype(np.int64),
+        actions=np.concatenate(actions) if with_actions else None,
+        goals=np.concatenate(goals) if with_goals else None,
+        sources=[p[0] for p in parts],
+    )
+
+
+def sample_windows(data: ContextData, contexts: np.ndarray, batch_size: int, context_len: int,
+                   rng: np.random.Generator) -> Batch:
+    """``batch_size`` random windows of at most ``context_len`` frames from ``contexts``.
+
+    A window of a longer context starts at a random frame; a shorter context is taken whole and
+    padded at the end (``valid`` False).
+    """
+    chosen = contexts[rng.integers(0, len(contexts), batch_size)]
+    lengths = data.context_lengths[chosen]
+    take = np.minimum(lengths, context_len)
+    offsets = rng.integers(0, lengths - take + 1)
+    starts = data.context_starts[chosen] + offsets
+    t = np.arange(context_len)
+    valid = t[None, :] < take[:, None]  # (B, T)
+    index = np.where(valid, starts[:, None] + t[None, :], 0)  # padding reads frame 0, masked
+    resets = data.resets[index] & valid
+    resets[:, 0] = True  # a window starts a context: the belief starts from its prior
+    last_in_window = t[None, :] == (take - 1)[:, None]
+    target_mask = valid & ~data.episode_last[index] & ~last_in_window
+    return Batch(
+        states=data.states[index], next_rewards=np.where(valid, data.next_rewards[index], 0.0),
+        resets=resets, target_mask=target_mask, valid=valid,
+        actions=None if data.actions is None else data.actions[index],
+    )

@@ -1,0 +1,174 @@
+"""Build belief models by name, and save / load them as JSON + safetensors (never pickle).
+
+A checkpoint is a directory with
+  config.json        {"format": "craft-belief", "version": 1, "model_type": ..., "config": {...}}
+  model.safetensors  weights and the normalisation buffers
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from craft_model.configuration_belief import BeliefConfig
+from craft_model.configuration_craft import CraftConfig
+from craft_model.configuration_gru import GRUConfig
+from craft_model.configuration_varibad import VariBADConfig
+from craft_model.modeling_belief import BeliefModel, StatLike
+from craft_model.modeling_craft import CraftBelief
+from craft_model.modeling_gru import GRUBelief
+from craft_model.modeling_varibad import VariBADBelief
+
+FORMAT = "craft-belief"
+FORMAT_VERSION = 1
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+
+# CLI name -> (config class, model class, fields the name fixes)
+MODEL_TYPES: dict[str, tuple[type[BeliefConfig], type[BeliefModel], dict]] = {
+    "craft": (CraftConfig, CraftBelief, {"decode_state": False}),
+    "craft-sd": (CraftConfig, CraftBelief, {"decode_state": True}),
+    "gru": (GRUConfig, GRUBelief, {}),
+    "varibad": (VariBADConfig, VariBADBelief, {}),
+}
+
+
+def _model_class(config: BeliefConfig) -> type[BeliefModel]:
+    for config_class, model_class, _ in MODEL_TYPES.values():
+        if type(config) is config_class:
+            return model_class
+    raise ValueError(f"no belief model for config type {type(config).__name__}")
+
+
+def _make_config(model_type: str, fields: dict) -> BeliefConfig:
+    if model_type not in MODEL_TYPES:
+        raise ValueError(f"unknown belief model type {model_type!r}; known: {list(MODEL_TYPES)}")
+    config_class, _, fixed = MODEL_TYPES[model_type]
+    names = {f.name for f in dataclasses.fields(config_class)}
+    unexpected = sorted(set(fields) - names)
+    if unexpected:
+        raise ValueError(
+            f"unexpected {model_type} config fields {unexpected}; known: {sorted(names)}"
+        )
+    for key, value in fixed.items():
+        if key in fields and fields[key] != value:
+            raise ValueError(f"model type {model_type!r} requires {key}={value}, got "
+                             f"{fields[key]!r}")
+    try:
+        return config_class(**{**fields, **fixed})
+    except TypeError as err:  # a required field (state_dim) is missing
+        raise ValueError(f"invalid {model_type} config: {err}") from err
+
+
+def build_belief(model: str | BeliefConfig, state_dim: int | None = None,
+                 action_dim: int | None = None, *, state_mean: StatLike | None = None,
+                 state_std: StatLike | None = None, reward_mean: StatLike | None = None,
+                 reward_std: StatLike | None = None, **overrides) -> BeliefModel:
+    """A fresh belief model by CLI name ("craft", "craft-sd", "gru", "varibad") or config.
+
+    `overrides` are config fields; normalisation statistics (raw data scale, see
+    `BeliefModel.set_normalization`) are stored as buffers and saved with the weights.
+    """
+    fields = dict(overrides)
+    if state_dim is not None:
+        fields["state_dim"] = state_dim
+    if action_dim is not None:
+        fields["action_dim"] = action_dim
+    if isinstance(model, BeliefConfig):
+        names = {f.name for f in dataclasses.fields(model)}
+        unexpected = sorted(set(fields) - names)
+        if unexpected:
+            raise ValueError(f"unexpected config fields {unexpected}; known: {sorted(names)}")
+        config = dataclasses.replace(model, **fields)
+    else:
+        config = _make_config(model, fields)
+    belief = _model_class(config)(config)
+    belief.set_normalization(state_mean, state_std, reward_mean, reward_std)
+    return belief
+
+
+def save_belief(belief: BeliefModel, directory: str | os.PathLike) -> Path:
+    """Write `directory`/config.json and `directory`/model.safetensors; returns the directory.
+
+    Files are written under temporary names and renamed, so a crash never leaves a
+    half-written checkpoint under the final names.
+    """
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    meta = {"format": FORMAT, "version": FORMAT_VERSION, "model_type": belief.model_type,
+            "config": dataclasses.asdict(belief.config)}
+    tensors = {k: v.detach().cpu().contiguous() for k, v in belief.state_dict().items()}
+    tmp_weights = directory / (WEIGHTS_NAME + ".tmp")
+    save_file(tensors, str(tmp_weights), metadata={"format": FORMAT,
+                                                   "model_type": belief.model_type})
+    tmp_config = directory / (CONFIG_NAME + ".tmp")
+    tmp_config.write_text(json.dumps(meta, indent=2) + "\n")
+    os.replace(tmp_weights, directory / WEIGHTS_NAME)
+    os.replace(tmp_config, directory / CONFIG_NAME)
+    return directory
+
+
+def _resolve(path: Path) -> Path:
+    if path.is_file():
+        path = path.parent
+    for candidate in (path, path / "checkpoints" / "last"):
+        if (candidate / CONFIG_NAME).is_file():
+            return candidate
+    raise ValueError(
+        f"no belief checkpoint at {path}: expected {CONFIG_NAME} there or in checkpoints/last/"
+    )
+
+
+def load_belief(path: str | os.PathLike, expected_type: str | None = None,
+                device: str | torch.device = "cpu") -> BeliefModel:
+    """Rebuild a saved belief model, in eval mode.
+
+    path: a checkpoint directory, one of its files, or a run directory containing
+    checkpoints/last/. expected_type: raise unless the checkpoint is of this model type.
+    """
+    directory = _resolve(Path(path))
+    try:
+        meta = json.loads((directory / CONFIG_NAME).read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{directory / CONFIG_NAME} is not valid JSON: {err}") from err
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise ValueError(f"{directory / CONFIG_NAME} is not a {FORMAT} checkpoint config")
+    if meta.get("version") != FORMAT_VERSION:
+        raise ValueError(f"{directory}: checkpoint format version {meta.get('version')!r}, "
+                         f"this code reads version {FORMAT_VERSION}")
+    unexpected = sorted(set(meta) - {"format", "version", "model_type", "config"})
+    if unexpected:
+        raise ValueError(f"{directory / CONFIG_NAME}: unexpected keys {unexpected}")
+    model_type = meta.get("model_type")
+    if expected_type is not None and model_type != expected_type:
+        raise ValueError(
+            f"{directory} holds a {model_type!r} belief model, expected {expected_type!r}"
+        )
+    if not isinstance(meta.get("config"), dict):
+        raise ValueError(f"{directory / CONFIG_NAME}: 'config' must be an object")
+    config = _make_config(model_type, meta["config"])
+    belief = _model_class(config)(config)
+    weights_path = directory / WEIGHTS_NAME
+    if not weights_path.is_file():
+        raise ValueError(f"{directory}: missing {WEIGHTS_NAME}")
+    try:
+        tensors = load_file(str(weights_path))
+    except SafetensorError as err:
+        raise ValueError(f"{weights_path} is not a readable safetensors file: {err}") from err
+    expected = belief.state_dict()
+    problems = [f"missing {k}" for k in sorted(set(expected) - set(tensors))]
+    problems += [f"unexpected {k}" for k in sorted(set(tensors) - set(expected))]
+    problems += [f"{k}: checkpoint {tuple(tensors[k].shape)} vs model "
+                 f"{tuple(expected[k].shape)}" for k in sorted(set(expected) & set(tensors))
+                 if tensors[k].shape != expected[k].shape]
+    if problems:
+        shown = "; ".join(problems[:10]) + (" ..." if len(problems) > 10 else "")
+        raise ValueError(f"{weights_path} does not match its {model_type} config: {shown}")
+    belief.load_state_dict(tensors)
+    return belief.to(device).eval()

@@ -1,0 +1,68 @@
+"""Fields shared by every belief model: data sizes, latent, decoders and the ELBO."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+DECODE_MODES = ("next", "all")
+
+
+def require_positive(name: str, value: int | float) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | float) or value <= 0:
+        raise ValueError(f"{name} must be a positive number, got {value!r}")
+
+
+def require_layers(name: str, layers: tuple[int, ...]) -> None:
+    if not all(isinstance(w, int) and not isinstance(w, bool) and w > 0 for w in layers):
+        raise ValueError(f"{name} must be a sequence of positive layer widths, got {layers!r}")
+
+
+@dataclass
+class BeliefConfig:
+    """Base configuration; each model adds its own sequence-model fields.
+
+    Defaults are the paper's (Table "Action-Free Transformer Belief Model and RL
+    Hyperparameters"). `state_dim` and `action_dim` come from the data, never guessed.
+    """
+
+    state_dim: int
+    action_dim: int = 0  # 0 is allowed for action-free models without a state decoder
+    latent_dim: int = 5
+    reward_decoder_layers: tuple[int, ...] = (64, 64, 32)
+    state_decoder_layers: tuple[int, ...] = (64, 64, 32)
+    decode_state: bool = False  # add f_s(s_i, a_i, b_i) -> s_{i+1} to the ELBO (needs actions)
+    # "next": belief b_i decodes only r_{i+1} (the paper); "all": it also decodes the rewards
+    # (and states) of `decode_samples` random transitions of its context, past and future,
+    # as VariBAD does.
+    decode: str = "next"
+    decode_samples: int = 16
+    beta_reward: float = 10.0
+    beta_state: float = 200.0
+    beta_kl: float = 0.1
+    max_context_len: int = 10_000
+    dropout: float = 0.0
+
+    def __post_init__(self) -> None:
+        # JSON gives lists; keep tuples so configs compare and hash the same after a round trip.
+        self.reward_decoder_layers = tuple(self.reward_decoder_layers)
+        self.state_decoder_layers = tuple(self.state_decoder_layers)
+        require_positive("state_dim", self.state_dim)
+        if isinstance(self.action_dim, bool) or not isinstance(self.action_dim, int):
+            raise ValueError(f"action_dim must be an int >= 0, got {self.action_dim!r}")
+        if self.action_dim < 0:
+            raise ValueError(f"action_dim must be >= 0, got {self.action_dim}")
+        if self.decode_state and self.action_dim == 0:
+            raise ValueError("decode_state=True needs actions: action_dim must be > 0")
+        require_positive("latent_dim", self.latent_dim)
+        require_layers("reward_decoder_layers", self.reward_decoder_layers)
+        require_layers("state_decoder_layers", self.state_decoder_layers)
+        if self.decode not in DECODE_MODES:
+            raise ValueError(f"decode must be one of {DECODE_MODES}, got {self.decode!r}")
+        require_positive("decode_samples", self.decode_samples)
+        for name in ("beta_reward", "beta_state", "beta_kl"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) or value < 0:
+                raise ValueError(f"{name} must be a number >= 0, got {value!r}")
+        require_positive("max_context_len", self.max_context_len)
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout!r}")

@@ -1,0 +1,39 @@
+"""Configuration of CRAFT, the action-free transformer belief model ("craft", "craft-sd")."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from craft_model.configuration_belief import BeliefConfig, require_positive
+
+
+@dataclass
+class CraftConfig(BeliefConfig):
+    """CRAFT sizes; defaults from the paper's hyperparameter table.
+
+    `n_blocks` is the depth of each of the three stacks: state encoder, reward self-attention
+    and the shifted state-reward cross-attention.
+    """
+
+    d_model: int = 256
+    n_blocks: int = 1
+    n_heads: int = 4
+    ffn_dim: int = 512
+    state_embed_dim: int = 32
+    reward_embed_dim: int = 16
+    rope_base: float = 10_000.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for name in ("d_model", "n_blocks", "n_heads", "ffn_dim", "state_embed_dim",
+                     "reward_embed_dim", "rope_base"):
+            require_positive(name, getattr(self, name))
+        if self.d_model % self.n_heads:
+            raise ValueError(
+                f"d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})"
+            )
+        if (self.d_model // self.n_heads) % 2:
+            raise ValueError(
+                f"RoPE rotates pairs of dimensions: head size d_model / n_heads = "
+                f"{self.d_model // self.n_heads} must be even"
+            )

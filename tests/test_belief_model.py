@@ -1,0 +1,289 @@
+"""Belief models: shapes, alignment/causality, RoPE, ELBO masks, gradients, learning."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from craft_model import arrival_rewards, build_belief
+from craft_model.modeling_craft import RotaryEmbedding
+
+MODELS = ["craft", "craft-sd", "gru", "varibad"]
+S, A = 6, 3
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny models run fastest on one thread, and then do not fight other processes for cores."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def tiny(name: str, **overrides):
+    """Small sizes so that every test runs in well under a second on a CPU."""
+    sizes = dict(d_model=16, n_heads=2, ffn_dim=32, state_embed_dim=8, reward_embed_dim=4)
+    if name in ("gru", "varibad"):
+        sizes = dict(hidden_size=16, state_embed_dim=8, reward_embed_dim=4)
+    torch.manual_seed(0)
+    return build_belief(name, state_dim=S, action_dim=A, reward_decoder_layers=(16, 16),
+                        state_decoder_layers=(16, 16), **{**sizes, **overrides})
+
+
+def context(B: int = 2, T: int = 24, episode: int = 10, seed: int = 1):
+    g = torch.Generator().manual_seed(seed)
+    states = torch.randn(B, T, S, generator=g)
+    next_rewards = torch.randn(B, T, generator=g)
+    actions = torch.randn(B, T, A, generator=g)
+    resets = torch.zeros(B, T, dtype=torch.bool)
+    resets[:, ::episode] = True
+    return states, next_rewards, resets, actions
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_infer_and_step_shapes(name):
+    belief = tiny(name)
+    states, next_rewards, resets, actions = context(B=3, T=7)
+    rho = arrival_rewards(next_rewards, resets)
+    mu, std = belief.infer(states, rho, resets, actions)
+    assert mu.shape == std.shape == (3, 7, 5)
+    assert (std > 0).all()
+    # output 0 of a context is the prior
+    assert torch.equal(mu[:, 0], torch.zeros(3, 5)) and torch.equal(std[:, 0], torch.ones(3, 5))
+    cache = belief.start(3)
+    mu_t, std_t = belief.step(cache, states[:, 0], rho[:, 0], resets[:, 0], actions[:, 0])
+    assert mu_t.shape == std_t.shape == (3, 5)
+    losses = belief.elbo(dict(states=states, next_rewards=next_rewards, resets=resets,
+                              actions=actions))
+    expected = {"loss", "reward_mse", "kl"} | ({"state_mse"} if name in ("craft-sd", "varibad")
+                                              else set())
+    assert set(losses) == expected
+    assert all(v.dim() == 0 and torch.isfinite(v) for v in losses.values())
+
+
+def test_arrival_rewards():
+    next_rewards = torch.tensor([[1.0, 2.0, 3.0, 4.0, 5.0]])
+    resets = torch.tensor([[True, False, False, True, False]])
+    assert arrival_rewards(next_rewards, resets).tolist() == [[0.0, 1.0, 2.0, 0.0, 4.0]]
+
+
+def _outputs(belief, states, rho, resets, actions):
+    mu, std = belief.infer(states, rho, resets, actions)
+    return torch.cat([mu, std], dim=-1)[0]  # (T, 2L)
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_output_t_sees_exactly_states_to_t_and_rewards_before_t(name):
+    """Every model: s_t first affects output t; rho_t, reset_t and a_t first affect t + 1."""
+    belief = tiny(name)
+    states, next_rewards, resets, actions = context(B=1, T=16, episode=100)
+    rho = arrival_rewards(next_rewards, resets)
+    base = _outputs(belief, states, rho, resets, actions)
+    for t in (1, 4, 9):
+        s2 = states.clone()
+        s2[0, t] += 1.0
+        r2 = rho.clone()
+        r2[0, t] += 1.0
+        f2 = resets.clone()
+        f2[0, t] = True
+        a2 = actions.clone()
+        a2[0, t] += 1.0
+        for label, first, inputs in (("state", t, (s2, rho, resets, actions)),
+                                     ("reward", t + 1, (states, r2, resets, actions)),
+                                     ("reset", t + 1, (states, rho, f2, actions)),
+                                     ("action", t + 1, (states, rho, resets, a2))):
+            out = _outputs(belief, *inputs)
+            diff = (out - base).abs().amax(-1)
+            assert diff[:first].max() < 1e-6, f"{name}: {label} at {t} leaks into an earlier output"
+            if label == "action" and name != "varibad":
+                assert diff.max() < 1e-6, f"{name} must ignore actions"
+            else:
+                assert diff[first] > 1e-5, f"{name}: {label} at {t} does not reach output {first}"
+
+
+def test_first_token_arrival_reward_and_reset_flags_are_ignored():
+    belief = tiny("craft")
+    states, next_rewards, resets, _ = context(B=1, T=8)
+    rho = arrival_rewards(next_rewards, resets)
+    base = _outputs(belief, states, rho, resets, None)
+    rho2, resets2 = rho.clone(), resets.clone()
+    rho2[0, 0] = 5.0  # t = 0 always counts as a reset: its reward is not information
+    resets2[0, 0] = False
+    assert torch.allclose(_outputs(belief, states, rho2, resets2, None), base, atol=1e-6)
+
+
+def test_rope_scores_depend_only_on_relative_position():
+    rope = RotaryEmbedding(head_dim=16, max_positions=4096, base=10_000.0)
+    g = torch.Generator().manual_seed(0)
+    q, k = torch.randn(2, 1, 1, 1, 16, generator=g)
+
+    def score(m: int, n: int) -> float:
+        qm = rope(q, torch.tensor([[m]]))
+        kn = rope(k, torch.tensor([[n]]))
+        return float((qm * kn).sum())
+
+    for delta in (0, 1, 7, 300):
+        ref = score(delta, 0)
+        for offset in (1, 50, 1000, 3000):
+            assert abs(score(offset + delta, offset) - ref) < 1e-4
+    assert abs(score(7, 0) - score(1, 0)) > 1e-3  # and it does depend on the difference
+    # the rotation keeps norms, so RoPE changes only angles between queries and keys
+    assert torch.allclose(rope(q, torch.tensor([[1234]])).norm(), q.norm(), atol=1e-5)
+
+
+def _batch(T: int = 24, episode: int = 10):
+    states, next_rewards, resets, actions = context(B=2, T=T, episode=episode)
+    target_mask = torch.ones(2, T, dtype=torch.bool)
+    target_mask[:, episode - 1::episode] = False  # last frame of every episode
+    target_mask[:, -1] = False
+    valid = torch.ones(2, T, dtype=torch.bool)
+    valid[1, -5:] = False  # row 1 is right-padded
+    return dict(states=states, next_rewards=next_rewards, resets=resets, actions=actions,
+                target_mask=target_mask, valid=valid)
+
+
+def _loss(belief, batch) -> dict:
+    torch.manual_seed(123)  # the same posterior samples (and decode="all" picks) every call
+    return {k: v.item() for k, v in belief.elbo(batch).items()}
+
+
+@pytest.mark.parametrize("name", MODELS)
+@pytest.mark.parametrize("decode", ["next", "all"])
+def test_elbo_ignores_masked_targets_and_padding(name, decode):
+    belief = tiny(name, decode=decode, decode_samples=4)
+    batch = _batch()
+    base = _loss(belief, batch)
+    # next.reward of an episode's last frame: no transition, and no input (the next frame is
+    # a reset whose arrival reward is 0)
+    changed = {k: v.clone() for k, v in batch.items()}
+    changed["next_rewards"][:, 9] += 10.0
+    changed["next_rewards"][:, 19] -= 10.0
+    # next state of that frame is a fresh episode: no state target either
+    assert _loss(belief, changed) == pytest.approx(base, abs=1e-6)
+    # padding frames change nothing
+    padded = {k: v.clone() for k, v in batch.items()}
+    padded["states"][1, -5:] = 100.0
+    padded["next_rewards"][1, -6:] = 100.0  # frame T-6 is the last real one: its target too
+    padded["actions"][1, -6:] = 100.0
+    assert _loss(belief, padded) == pytest.approx(base, abs=1e-6)
+    # a real target does count
+    real = {k: v.clone() for k, v in batch.items()}
+    real["next_rewards"][0, 3] += 10.0
+    assert abs(_loss(belief, real)["reward_mse"] - base["reward_mse"]) > 1e-3
+
+
+def test_elbo_target_mask_defaults_to_episode_boundaries():
+    belief = tiny("craft-sd")
+    batch = _batch()
+    implicit = {k: v for k, v in batch.items() if k != "target_mask"}
+    assert _loss(belief, implicit) == pytest.approx(_loss(belief, batch), abs=1e-6)
+
+
+def test_elbo_rejects_bad_batches():
+    belief = tiny("craft")
+    batch = _batch()
+    with pytest.raises(ValueError, match="unknown elbo batch keys"):
+        belief.elbo({**batch, "rewards": batch["next_rewards"]})
+    bad = dict(batch, valid=torch.tensor([[True] * 23 + [False], [False] + [True] * 23]))
+    with pytest.raises(ValueError, match="right padding"):
+        belief.elbo(bad)
+    with pytest.raises(ValueError, match="needs actions"):
+        tiny("varibad").elbo({k: v for k, v in batch.items() if k != "actions"})
+
+
+@pytest.mark.parametrize("name,decode", [("craft", "next"), ("craft-sd", "all"),
+                                         ("gru", "next"), ("varibad", "all")])
+def test_gradient_reaches_every_parameter(name, decode):
+    belief = tiny(name, decode=decode, decode_samples=4)
+    belief.elbo(_batch())["loss"].backward()
+    for pname, p in belief.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, f"{name}: no gradient to {pname}"
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_loss_falls_when_overfitting_one_batch(name):
+    belief = tiny(name)
+    states, _, resets, actions = context(B=4, T=20, episode=10)
+    # learnable targets (smooth states, reward a function of the state), so that the check
+    # fails for real reasons only
+    states = states.cumsum(1) * 0.2
+    next_rewards = torch.tanh(states[..., 0] - states[..., 1])
+    batch = dict(states=states, next_rewards=next_rewards, resets=resets, actions=actions)
+    opt = torch.optim.Adam(belief.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(80):
+        loss = belief.elbo(batch)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    first, last = sum(losses[:5]) / 5, sum(losses[-5:]) / 5
+    assert last < 0.5 * first, f"{name}: loss {first:.3f} -> {last:.3f}"
+
+
+@pytest.mark.parametrize("name", ["craft", "varibad"])
+def test_normalisation_is_applied_inside(name):
+    """A model with statistics on raw data equals one without on pre-normalised data."""
+    states, next_rewards, resets, actions = context(B=2, T=12)
+    mean, std = torch.randn(S), torch.rand(S) + 0.5
+    rmean, rstd = 0.7, 3.0
+    raw = tiny(name)
+    raw.set_normalization(mean, std, rmean, rstd)
+    plain = tiny(name)
+    rho = arrival_rewards(next_rewards, resets)
+    a = raw.infer(states, rho, resets, actions)
+    b = plain.infer((states - mean) / std, (rho - rmean) / rstd, resets, actions)
+    for x, y in zip(a, b, strict=True):
+        assert torch.allclose(x, y, atol=1e-5)
+    assert not torch.allclose(a[0], plain.infer(states, rho, resets, actions)[0], atol=1e-3)
+
+
+def test_normalisation_validation():
+    belief = tiny("gru")
+    belief.set_normalization(state_std=[1.0, 0.0, 2.0, 1.0, 1.0, 1.0])
+    assert belief.state_std.tolist() == [1.0, 1.0, 2.0, 1.0, 1.0, 1.0]  # constant dim: centred
+    with pytest.raises(ValueError, match="shape"):
+        belief.set_normalization(state_mean=[0.0, 1.0])
+    with pytest.raises(ValueError, match=">= 0"):
+        belief.set_normalization(reward_std=-1.0)
+    with pytest.raises(ValueError, match="finite"):
+        belief.set_normalization(reward_mean=float("nan"))
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_context_longer_than_allowed_errors(name):
+    belief = tiny(name, max_context_len=8)
+    states, next_rewards, resets, actions = context(B=1, T=9)
+    rho = arrival_rewards(next_rewards, resets)
+    with pytest.raises(ValueError, match="max_context_len=8"):
+        belief.infer(states, rho, resets, actions)
+    with pytest.raises(ValueError, match="max_context_len=8"):
+        belief.elbo(dict(states=states, next_rewards=next_rewards, resets=resets,
+                         actions=actions))
+    belief.infer(states[:, :8], rho[:, :8], resets[:, :8], actions[:, :8])  # 8 is fine
+    cache = belief.start(1)
+    for t in range(8):
+        belief.step(cache, states[:, t], rho[:, t], resets[:, t], actions[:, t])
+    with pytest.raises(ValueError, match="max_context_len=8"):
+        belief.step(cache, states[:, 8], rho[:, 8], resets[:, 8], actions[:, 8])
+    belief.clear(cache, torch.tensor([True]))  # a new context starts from zero
+    belief.step(cache, states[:, 0], rho[:, 0], resets[:, 0], actions[:, 0])
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("name", MODELS)
+def test_cuda_infer_matches_step(name, monkeypatch):
+    # cuDNN's GRU would otherwise run in TF32, whose rounding is far above float32's
+    monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)
+    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", False)
+    belief = tiny(name).cuda()
+    states, next_rewards, resets, actions = (x.cuda() for x in context(B=2, T=40))
+    rho = arrival_rewards(next_rewards, resets)
+    mu, _ = belief.infer(states, rho, resets, actions)
+    cache = belief.start(2)
+    prev = torch.zeros_like(actions[:, 0])
+    for t in range(40):
+        mu_t, _ = belief.step(cache, states[:, t], rho[:, t], resets[:, t], prev)
+        prev = actions[:, t]
+        assert torch.allclose(mu_t, mu[:, t], atol=1e-4)

@@ -1,0 +1,99 @@
+"""Incremental inference: a run of `step` calls gives the numbers of one `infer` pass."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from craft_model import arrival_rewards, build_belief
+
+MODELS = ["craft", "craft-sd", "gru", "varibad"]
+S, A = 5, 2
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny models run fastest on one thread, and then do not fight other processes for cores."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def tiny(name: str):
+    sizes = dict(d_model=16, n_heads=2, ffn_dim=32, state_embed_dim=8, reward_embed_dim=4)
+    if name in ("gru", "varibad"):
+        sizes = dict(hidden_size=16, state_embed_dim=8, reward_embed_dim=4)
+    torch.manual_seed(0)
+    belief = build_belief(name, state_dim=S, action_dim=A, reward_decoder_layers=(8,),
+                          state_decoder_layers=(8,), **sizes)
+    belief.set_normalization(torch.linspace(-1, 1, S), torch.linspace(0.5, 2, S), 0.2, 1.5)
+    return belief.eval()
+
+
+def meta_episode(B: int, T: int, seed: int):
+    """Episodes of uneven lengths per row, so resets fall at different steps in each row."""
+    g = torch.Generator().manual_seed(seed)
+    states = torch.randn(B, T, S, generator=g).cumsum(1) * 0.1
+    next_rewards = torch.rand(B, T, generator=g)
+    actions = torch.rand(B, T, A, generator=g) * 2 - 1
+    resets = torch.rand(B, T, generator=g) < 1 / 150
+    resets[:, 0] = True
+    return states, arrival_rewards(next_rewards, resets), resets, actions
+
+
+def run_steps(belief, cache, states, rho, resets, actions, clear_at=None):
+    """Step through (B, T) frames; `clear_at[b]` starts a new context in row b at that step."""
+    B, T, _ = states.shape
+    mus, stds = [], []
+    prev_action = torch.zeros(B, A)
+    for t in range(T):
+        if clear_at is not None:
+            mask = torch.tensor([c == t for c in clear_at])
+            belief.clear(cache, mask)
+            prev_action[mask] = 0.0
+        mu, std = belief.step(cache, states[:, t], rho[:, t], resets[:, t], prev_action)
+        prev_action = actions[:, t]
+        mus.append(mu)
+        stds.append(std)
+    return torch.stack(mus, 1), torch.stack(stds, 1)
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_step_equals_infer_over_1000_tokens_with_resets(name):
+    belief = tiny(name)
+    states, rho, resets, actions = meta_episode(B=3, T=1000, seed=0)
+    assert resets[:, 1:].sum() >= 9  # several episodes per row
+    mu, std = belief.infer(states, rho, resets, actions)
+    mu_s, std_s = run_steps(belief, belief.start(3), states, rho, resets, actions)
+    assert (mu_s - mu).abs().max() < 1e-5
+    assert (std_s - std).abs().max() < 1e-5
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_per_row_clear_matches_infer_on_split_contexts(name):
+    belief = tiny(name)
+    T = 600
+    states, rho, resets, actions = meta_episode(B=2, T=T, seed=1)
+    clear_at = [250, 430]  # each row starts a second context at its own step
+    mu_s, std_s = run_steps(belief, belief.start(2), states, rho, resets, actions, clear_at)
+    for row, cut in enumerate(clear_at):
+        for lo, hi in ((0, cut), (cut, T)):
+            part = slice(lo, hi)
+            r = slice(row, row + 1)
+            mu, std = belief.infer(states[r, part], rho[r, part], resets[r, part],
+                                   actions[r, part])
+            assert (mu_s[r, part] - mu).abs().max() < 1e-5, (row, lo)
+            assert (std_s[r, part] - std).abs().max() < 1e-5, (row, lo)
+    # the first frame of the new context gets the prior
+    assert torch.equal(mu_s[0, 250], torch.zeros(5))
+
+
+def test_step_rejects_wrong_shapes():
+    belief = tiny("craft")
+    cache = belief.start(2)
+    with pytest.raises(ValueError, match="state must be"):
+        belief.step(cache, torch.zeros(3, S), torch.zeros(3), torch.zeros(3, dtype=torch.bool))
+    with pytest.raises(ValueError, match="needs actions"):
+        tiny("varibad").step(tiny("varibad").start(2), torch.zeros(2, S), torch.zeros(2),
+                             torch.zeros(2, dtype=torch.bool))
