@@ -116,6 +116,62 @@ def info(
                    f"{row['mean_return']:>11.1f}")
 
 
+def parse_overrides(items: list[str]) -> dict:
+    """``--model d_model=128 --model n_heads=2``: JSON values, bare strings otherwise."""
+    overrides = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            fail(f"--model takes KEY=VALUE, got {item!r}")
+        try:
+            overrides[key] = json.loads(value)
+        except json.JSONDecodeError:
+            overrides[key] = value
+    return overrides
+
+
+@app.command()
+def pretrain(
+    datasets: Annotated[list[str], typer.Argument(
+        help="LeRobot datasets: local directories or hub repo ids (mixed).")],
+    out: Annotated[Path, typer.Option(help="Run directory.")],
+    belief: Annotated[str, typer.Option(help="craft, craft-sd, gru or varibad.")] = "craft",
+    steps: Annotated[int, typer.Option(help="Optimiser updates.")] = 2000,
+    batch_size: Annotated[int, typer.Option(help="Contexts per update.")] = 10,
+    context_len: Annotated[int | None, typer.Option(
+        help="Tokens per training window (default: a whole meta-episode).")] = None,
+    lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-3,
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda[:N].")] = "auto",
+    val_fraction: Annotated[float, typer.Option(
+        help="Share of task variations held out for validation.")] = 0.1,
+    seed: Annotated[int, typer.Option()] = 0,
+    resume: Annotated[bool, typer.Option(help="Continue from the last checkpoint.")] = False,
+    state_key: Annotated[str, typer.Option(help="Column holding the state.")] =
+        "observation.state",
+    reward_key: Annotated[str, typer.Option(help="Column holding the reward.")] = "next.reward",
+    decode: Annotated[str, typer.Option(
+        help="next (the paper's ELBO) or all (also past and future rewards, as VariBAD).")] =
+        "next",
+    log_every: Annotated[int, typer.Option(help="Steps between metrics lines.")] = 10,
+    checkpoint_every: Annotated[int, typer.Option(help="Steps between checkpoints.")] = 500,
+    model: Annotated[list[str] | None, typer.Option(
+        help="Belief config override KEY=VALUE (repeatable), e.g. d_model=128.")] = None,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+) -> None:
+    """Pretrain a belief model offline on action-free LeRobot data (the ELBO of the paper)."""
+    from pipelines.pretrain import PretrainConfig
+    from pipelines.pretrain import pretrain as run_pretrain
+
+    config = run_or_fail(lambda: PretrainConfig(
+        datasets=datasets, out=out, belief=belief, steps=steps, batch_size=batch_size,
+        context_len=context_len, lr=lr, device=device, val_fraction=val_fraction, seed=seed,
+        resume=resume, state_key=state_key, reward_key=reward_key, decode=decode,
+        log_every=log_every, checkpoint_every=checkpoint_every,
+        model=parse_overrides(model or []), show_progress=not quiet))
+    run = run_or_fail(lambda: run_pretrain(config))
+    typer.echo(f"run in {run}: checkpoints/last, metrics.jsonl, eval.json")
+
+
 def main() -> None:
     app()
 

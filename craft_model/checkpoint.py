@@ -117,7 +117,8 @@ def save_belief(belief: BeliefModel, directory: str | os.PathLike) -> Path:
 def _resolve(path: Path) -> Path:
     if path.is_file():
         path = path.parent
-    for candidate in (path, path / "checkpoints" / "last"):
+    # a run directory has its own config.json beside checkpoints/: the checkpoint wins
+    for candidate in (path / "checkpoints" / "last", path):
         if (candidate / CONFIG_NAME).is_file():
             return candidate
     raise ValueError(

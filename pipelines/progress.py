@@ -46,3 +46,36 @@ class FrameProgress:
         rate = (self.frames - self._start_frames) / elapsed if elapsed > 0 else 0.0
         self._progress.update(self._task, completed=self.frames,
                               episodes=self.items * self.episodes_per_item, rate=rate)
+
+
+class StepProgress:
+    """A rich progress bar over optimisation steps with a line of live metrics.
+
+    >>> with StepProgress(total_steps=100, done_steps=20) as bar:
+    ...     bar.advance(1, loss=0.3, tokens_per_s=5e3)
+    """
+
+    def __init__(self, total_steps: int, done_steps: int = 0, enabled: bool = True,
+                 description: str = "") -> None:
+        self._progress = Progress(
+            TextColumn("[bold]{task.description}"), BarColumn(),
+            TextColumn("step {task.completed:,.0f}/{task.total:,.0f}"),
+            TextColumn("{task.fields[metrics]}"), TimeElapsedColumn(), TimeRemainingColumn(),
+            disable=not enabled,
+        )
+        self._task = self._progress.add_task(description, total=total_steps,
+                                             completed=done_steps, metrics="")
+
+    def __enter__(self) -> StepProgress:
+        self._progress.__enter__()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._progress.__exit__(*exc)
+
+    def advance(self, steps: int = 1, **metrics: float) -> None:
+        shown = "  ".join(f"{k} {v:,.4g}" for k, v in metrics.items())
+        if metrics:
+            self._progress.update(self._task, advance=steps, metrics=shown)
+        else:
+            self._progress.update(self._task, advance=steps)

@@ -1,0 +1,366 @@
+"""``craft probe``: what a belief model's latent holds about the task, along each context.
+
+At each probe position p (output p of a context: the belief for acting at s_p, which has seen
+p arrival rewards, see ``craft_model.modeling_belief``) and over the contexts longer than p:
+
+- ``accuracy``: a multinomial logistic regression (small L2) from the latent mean mu_p to the
+  task name;
+- ``goal_r2``: a ridge regression from mu_p to the hidden goal ``observation.goal`` (states do
+  not show it, so the belief must infer it from rewards); R^2 = 1 - SSE / SST per goal
+  coordinate, averaged over the coordinates that vary (a constant coordinate, SST 0, is left
+  out rather than giving NaN; None if none varies);
+- ``accuracy_mean``, ``goal_r2_mean``: the same probes on the running mean of mu_1..mu_p (output
+  0 is the prior N(0, I), the same for every context, so it is left out of the mean);
+- ``reward_r2``: R^2 of the model's own reward decoder at output p, fed the latent mean (not a
+  sample, so the score is deterministic) and decoding transition p-1 -> p, i.e. r_p =
+  ``next_rewards[p-1]``, as the ELBO does. R^2 is invariant to the affine reward normalisation,
+  so it is the same on the raw and the normalised scale. Contexts whose frame p-1 ends an
+  episode have no transition there and are left out. No fitting is involved: the decoder was
+  trained, maybe on these very contexts.
+
+Probes are cross-validated over folds of whole task variations (``context_groups``): every
+context is scored by the probe fitted on the folds that do not hold its variation, features are
+standardised with the fit side's statistics, and each metric is computed once on the pooled
+out-of-fold predictions. For accuracy that equals the mean of the folds' accuracies weighted by
+their size; for R^2 pooling matters, since a fold of one variation has a constant goal (SST 0).
+Folds are dealt task by task, so a task with at least ``folds`` variations is never held out as
+a whole. ``chance`` is the majority-task rate over the probed contexts (1 / number of tasks when
+they are balanced): what predicting the most frequent task scores. A dataset without
+``observation.goal`` gives ``goal_r2`` and ``goal_r2_mean`` None.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from craft_data.contexts import DEFAULT_REWARD_KEY, DEFAULT_STATE_KEY, ContextData, load_contexts
+from craft_model import BeliefModel, arrival_rewards, load_belief
+from craft_model.modeling_belief import MIN_STD
+
+DEFAULT_POSITIONS = (1, 10, 100, 500, 1000)
+DEFAULT_FOLDS = 5
+L2 = 1e-3  # per-sample weight penalty of both probes (features are standardised)
+BATCH_FRAMES = 8_192  # frames per inference batch: bounds memory whatever the context length
+METRICS = ("accuracy", "accuracy_mean", "goal_r2", "goal_r2_mean", "reward_r2")
+
+
+@dataclass
+class Readout:
+    """What the belief gives at the probe positions, per context: (C, P, ...), NaN where the
+    context is not longer than the position (or, for rewards, has no transition there)."""
+
+    mu: np.ndarray  # (C, P, L) latent mean at output p
+    running: np.ndarray  # (C, P, L) mean of mu_1..mu_p
+    reward_pred: np.ndarray  # (C, P) decoded r_p, normalised
+    reward_target: np.ndarray  # (C, P) r_p, normalised
+
+
+# ------------------------------------------------------------------ reading beliefs
+
+
+def _batches(lengths: np.ndarray, batch_frames: int) -> list[np.ndarray]:
+    """Context indices in batches of similar length (less padding), each about batch_frames."""
+    order = np.argsort(lengths, kind="stable")
+    batches, current = [], []
+    for c in order:
+        current.append(c)
+        if len(current) * lengths[current[-1]] >= batch_frames:
+            batches.append(np.array(current))
+            current = []
+    if current:
+        batches.append(np.array(current))
+    return batches
+
+
+@torch.no_grad()
+def _read_batch(belief: BeliefModel, data: ContextData, contexts: np.ndarray,
+                lengths: np.ndarray, positions: np.ndarray) -> dict[str, np.ndarray]:
+    """Infer one batch of contexts, truncated to ``lengths`` frames and right-padded."""
+    device, dtype = belief.state_mean.device, belief.state_mean.dtype
+    T = int(lengths.max())
+    t = np.arange(T)
+    valid = t[None, :] < lengths[:, None]  # (B, T)
+    index = np.where(valid, data.context_starts[contexts, None] + t[None, :], 0)  # pad: frame 0
+
+    def tensor(array: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(array, device=device)
+
+    states = tensor(data.states[index]).to(dtype)
+    next_rewards = tensor(np.where(valid, data.next_rewards[index], 0.0)).to(dtype)
+    resets = tensor(data.resets[index] & valid)
+    resets[:, 0] = True  # a context starts an episode, as the model reads it
+    actions = None
+    if belief.uses_actions:
+        actions = tensor(data.actions[index]).to(dtype)
+    mu, _ = belief.infer(states, arrival_rewards(next_rewards, resets), resets, actions)
+
+    # positions this batch's padding reaches are clamped here and masked as NaN by the caller
+    p = torch.as_tensor(np.minimum(positions, T - 1), device=device)  # (P,)
+    running = mu[:, 1:].cumsum(1)[:, p - 1] / p[None, :, None].to(dtype)
+    s = belief._norm_states(states)  # the decoders read normalised states, as in the ELBO
+    action_prev = None if actions is None else actions[:, p - 1]
+    pred = belief.reward_decoder(mu[:, p], s[:, p - 1], s[:, p], action_prev)  # (B, P)
+    target = belief._norm_rewards(next_rewards[:, p - 1])
+    return {"mu": mu[:, p], "running": running, "reward_pred": pred, "reward_target": target}
+
+
+def read_beliefs(belief: BeliefModel, data: ContextData, positions: Sequence[int],
+                 batch_frames: int = BATCH_FRAMES) -> Readout:
+    """Latent means, running means and decoded rewards at ``positions`` of every context.
+
+    Runs ``belief.infer`` in eval mode in batches of about ``batch_frames`` frames; contexts are
+    cut after the last position needed, which causality makes exact.
+    """
+    positions = np.asarray(positions, np.int64)
+    C, P, L = data.num_contexts, len(positions), belief.config.latent_dim
+    lengths = np.minimum(data.context_lengths, positions.max() + 1)
+    out = {"mu": np.full((C, P, L), np.nan), "running": np.full((C, P, L), np.nan),
+           "reward_pred": np.full((C, P), np.nan), "reward_target": np.full((C, P), np.nan)}
+    readable = np.flatnonzero(lengths > positions.min())  # shorter ones have no probe position
+    was_training = belief.training
+    belief.eval()
+    try:
+        for batch_index in _batches(lengths[readable], batch_frames):
+            contexts = readable[batch_index]
+            batch = _read_batch(belief, data, contexts, lengths[contexts], positions)
+            for key, value in batch.items():
+                out[key][contexts] = value.double().cpu().numpy()
+    finally:
+        belief.train(was_training)
+
+    present = positions[None, :] < data.context_lengths[:, None]  # (C, P)
+    frame_before = np.minimum(data.context_starts[:, None] + positions[None, :] - 1,
+                              len(data.episode_last) - 1)  # clipped where not present
+    transition = present & ~data.episode_last[frame_before]  # p-1 -> p inside an episode
+    for key in ("mu", "running"):
+        out[key][~present] = np.nan
+    for key in ("reward_pred", "reward_target"):
+        out[key][~transition] = np.nan
+    return Readout(**out)
+
+
+# ------------------------------------------------------------------ folds and probes
+
+
+def grouped_folds(groups: np.ndarray, labels: np.ndarray, folds: int, seed: int) -> np.ndarray:
+    """Fold id (C,) of each context: whole groups (task variations) per fold, deterministic.
+
+    Groups are shuffled within each label (task) and dealt round-robin over the folds, so a
+    label's groups spread over all folds. At most one fold per group.
+    """
+    unique, first = np.unique(groups, return_index=True)
+    if len(unique) < 2:
+        raise ValueError(f"probing holds out task variations, so it needs at least 2; these "
+                         f"contexts have {len(unique)}")
+    if folds < 2:
+        raise ValueError(f"folds must be >= 2, got {folds}")
+    n_folds = min(folds, len(unique))
+    shuffle = np.random.default_rng(seed).permutation(len(unique))
+    order = np.lexsort((shuffle, labels[first]))  # by label, then at random
+    group_fold = np.empty(len(unique), np.int64)
+    group_fold[order] = np.arange(len(unique)) % n_folds
+    return group_fold[np.searchsorted(unique, groups)]
+
+
+def _standardise(fit: np.ndarray, *others: np.ndarray) -> list[np.ndarray]:
+    """Scale by the fit side's statistics; a constant feature is only centred."""
+    mean, std = fit.mean(0), fit.std(0)
+    std = np.where(std < MIN_STD, 1.0, std)
+    return [(x - mean) / std for x in (fit, *others)]
+
+
+def fit_logistic(x: np.ndarray, labels: np.ndarray, n_classes: int, l2: float = L2,
+                 max_iter: int = 200) -> np.ndarray:
+    """Multinomial logistic regression by LBFGS: weights (D + 1, K), the last row the bias.
+
+    Minimises mean cross-entropy + l2 / 2 * |W|^2 (bias not penalised), which keeps separable
+    classes from diverging.
+    """
+    X = torch.as_tensor(np.c_[x, np.ones(len(x))], dtype=torch.float64)
+    y = torch.as_tensor(labels, dtype=torch.long)
+    W = torch.zeros(X.shape[1], n_classes, dtype=torch.float64, requires_grad=True)
+    optimizer = torch.optim.LBFGS([W], lr=1.0, max_iter=max_iter, tolerance_grad=1e-9,
+                                  tolerance_change=1e-12, line_search_fn="strong_wolfe")
+
+    def closure() -> torch.Tensor:
+        optimizer.zero_grad()
+        loss = F.cross_entropy(X @ W, y) + 0.5 * l2 * W[:-1].pow(2).sum()
+        loss.backward()
+        return loss
+
+    with torch.enable_grad():  # callers may hold no_grad
+        optimizer.step(closure)
+    return W.detach().numpy()
+
+
+def fit_ridge(x: np.ndarray, y: np.ndarray, l2: float = L2) -> np.ndarray:
+    """Ridge regression in closed form: weights (D + 1, K), the last row the bias.
+
+    Minimises mean squared error + l2 * |W|^2 on centred data (bias not penalised).
+    """
+    x_mean, y_mean = x.mean(0), y.mean(0)
+    xc = x - x_mean
+    gram = xc.T @ xc / len(x) + l2 * np.eye(x.shape[1])
+    W = np.linalg.solve(gram, xc.T @ (y - y_mean) / len(x))
+    return np.vstack([W, y_mean - x_mean @ W])
+
+
+def _with_bias(x: np.ndarray) -> np.ndarray:
+    return np.c_[x, np.ones(len(x))]
+
+
+def r2_score(y: np.ndarray, pred: np.ndarray) -> float | None:
+    """1 - SSE / SST per column, averaged over the columns that vary; None if none does."""
+    y, pred = y.reshape(len(y), -1), pred.reshape(len(pred), -1)
+    if len(y) < 2:
+        return None
+    sst = ((y - y.mean(0)) ** 2).sum(0)
+    varies = sst > len(y) * MIN_STD**2
+    if not varies.any():
+        return None
+    sse = ((y - pred) ** 2).sum(0)
+    return float(np.mean(1.0 - sse[varies] / sst[varies]))
+
+
+def out_of_fold(x: np.ndarray, fold: np.ndarray, fit, predict) -> tuple[np.ndarray, np.ndarray]:
+    """Predictions of each context by the probe fitted on the other folds.
+
+    ``fit(x_fit, fit_index)`` returns a model, ``predict(model, x)`` its predictions. Returns
+    (scored mask, predictions of the scored rows); a fold with nothing to fit on is unscored.
+    """
+    scored = np.zeros(len(x), bool)
+    preds = []
+    for k in np.unique(fold):
+        test, train = fold == k, fold != k
+        if not train.any():
+            continue
+        x_fit, x_test = _standardise(x[train], x[test])
+        preds.append((np.flatnonzero(test), predict(fit(x_fit, train), x_test)))
+        scored |= test
+    order = np.concatenate([i for i, _ in preds]) if preds else np.zeros(0, np.int64)
+    values = np.concatenate([p for _, p in preds]) if preds else np.zeros(0)
+    return scored, values[np.argsort(order)]
+
+
+def cross_val_accuracy(x: np.ndarray, labels: np.ndarray, fold: np.ndarray,
+                       n_classes: int) -> float | None:
+    """Out-of-fold accuracy of the logistic probe; None if no fold could be scored."""
+    scored, pred = out_of_fold(
+        x, fold, lambda xf, train: fit_logistic(xf, labels[train], n_classes),
+        lambda W, xt: (_with_bias(xt) @ W).argmax(1))
+    return float((pred == labels[scored]).mean()) if scored.any() else None
+
+
+def cross_val_r2(x: np.ndarray, y: np.ndarray, fold: np.ndarray) -> float | None:
+    """R^2 (``r2_score``) of the pooled out-of-fold ridge predictions."""
+    scored, pred = out_of_fold(x, fold, lambda xf, train: fit_ridge(xf, y[train]),
+                               lambda W, xt: _with_bias(xt) @ W)
+    return r2_score(y[scored], pred) if scored.any() else None
+
+
+# ------------------------------------------------------------------ public API
+
+
+def _check_positions(positions: Sequence[int], data: ContextData,
+                     belief: BeliefModel) -> list[int]:
+    """The requested positions that some context reaches (and the model can read)."""
+    wanted = sorted({int(p) for p in positions})
+    if not wanted or wanted[0] < 1:
+        raise ValueError(f"probe positions must be >= 1 (output 0 is the prior), got "
+                         f"{list(positions)}")
+    longest = min(data.max_context_len, belief.config.max_context_len)
+    kept = [p for p in wanted if p < longest]
+    if not kept:
+        raise ValueError(f"positions {wanted} are beyond every context: the longest has "
+                         f"{data.max_context_len} frames (positions 0..{data.max_context_len - 1})"
+                         f" and the model reads at most {belief.config.max_context_len}")
+    return kept
+
+
+def probe_beliefs(belief: BeliefModel, data: ContextData,
+                  positions: Sequence[int] = DEFAULT_POSITIONS, folds: int = DEFAULT_FOLDS,
+                  seed: int = 0, batch_frames: int = BATCH_FRAMES) -> dict:
+    """Linear probes of the belief along ``data``'s contexts (see the module docstring).
+
+    Returns a JSON-ready dict: each metric maps position -> value (None where it cannot be
+    computed, e.g. one variation left at that position), positions no context reaches are left
+    out; ``goal_r2`` / ``goal_r2_mean`` are None when ``data`` has no goals.
+    """
+    if data.state_dim != belief.config.state_dim:
+        raise ValueError(f"the dataset's states have {data.state_dim} dimensions, the model "
+                         f"reads {belief.config.state_dim}: is state_key right?")
+    if belief.uses_actions and data.actions is None:
+        raise ValueError(f"this {belief.model_type} model reads actions; load the contexts "
+                         "with with_actions=True")
+    kept = _check_positions(positions, data, belief)
+    task_names, labels = np.unique(np.asarray(data.context_tasks), return_inverse=True)
+    tasks = [str(t) for t in task_names]
+    fold = grouped_folds(data.context_groups, labels, folds, seed)
+    readout = read_beliefs(belief, data, kept, batch_frames)
+    has_goals = data.goals is not None and np.isfinite(data.goals).all(1).any()
+
+    result: dict = {metric: {} for metric in METRICS}
+    result["contexts"], result["variations"] = {}, {}
+    for i, p in enumerate(kept):
+        here = np.flatnonzero(data.context_lengths > p)
+        result["contexts"][p] = len(here)
+        result["variations"][p] = len(np.unique(data.context_groups[here]))
+        for name, feats in (("", readout.mu[here, i]), ("_mean", readout.running[here, i])):
+            result["accuracy" + name][p] = cross_val_accuracy(feats, labels[here], fold[here],
+                                                              len(tasks))
+            if has_goals:
+                goal = data.goals[data.context_starts[here] + p].astype(np.float64)
+                ok = np.isfinite(goal).all(1)
+                result["goal_r2" + name][p] = cross_val_r2(feats[ok], goal[ok], fold[here][ok])
+        target, pred = readout.reward_target[:, i], readout.reward_pred[:, i]
+        has_target = np.isfinite(target)
+        result["reward_r2"][p] = r2_score(target[has_target], pred[has_target])
+    if not has_goals:
+        result["goal_r2"] = result["goal_r2_mean"] = None
+    majority = np.bincount(labels).max() / len(labels)
+    result.update(chance=float(majority), tasks=tasks, positions=kept,
+                  folds=int(fold.max()) + 1, model_type=belief.model_type)
+    return result
+
+
+def probe_run(run: str | Path, dataset: str | Path, state_key: str = DEFAULT_STATE_KEY,
+              reward_key: str = DEFAULT_REWARD_KEY, positions: Sequence[int] = DEFAULT_POSITIONS,
+              folds: int = DEFAULT_FOLDS, seed: int = 0, device: str = "cpu") -> dict:
+    """``craft probe RUN DATASET``: load the run's belief and the dataset, then probe."""
+    belief = load_belief(run, device=device)
+    data = load_contexts([dataset], state_key=state_key, reward_key=reward_key,
+                         with_actions=belief.uses_actions, with_goals=True)
+    return {"run": str(run), "dataset": str(dataset),
+            **probe_beliefs(belief, data, positions, folds, seed)}
+
+
+def format_probe(result: dict) -> str:
+    """A text table: one row per metric, one column per position, then chance and sizes."""
+    positions = result["positions"]
+    header = ["metric", *(f"p={p}" for p in positions)]
+
+    def cell(values: dict | None, p: int, fmt: str = "{:.3f}") -> str:
+        value = None if values is None else values.get(p)
+        return "-" if value is None else fmt.format(value)
+
+    rows = [header]
+    rows += [[m, *(cell(result[m], p) for p in positions)] for m in METRICS]
+    rows.append(["contexts", *(cell(result["contexts"], p, "{:d}") for p in positions)])
+    rows.append(["variations", *(cell(result["variations"], p, "{:d}") for p in positions)])
+    widths = [max(len(row[j]) for row in rows) for j in range(len(header))]
+    lines = ["  ".join(c.ljust(w) if j == 0 else c.rjust(w)
+                       for j, (c, w) in enumerate(zip(row, widths, strict=True))).rstrip()
+             for row in rows]
+    title = " on ".join(str(result[k]) for k in ("run", "dataset") if k in result)
+    footer = (f"chance accuracy (majority task) {result['chance']:.3f}; "
+              f"{len(result['tasks'])} task(s): {', '.join(result['tasks'])}; "
+              f"{result['folds']} folds of held-out variations; '-': not computable "
+              f"(no goals, constant target or too few variations)")
+    head = [f"probe of {result['model_type']} belief" + (f": {title}" if title else "")]
+    return "\n".join(head + lines + [footer])

@@ -1,0 +1,149 @@
+"""craft pretrain: a real (tiny) training run on collected and foreign datasets."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+from conftest import REPO, invoke_craft
+from safetensors.torch import load_file
+from test_contexts import foreign_dataset
+from test_hub import place_in_hub_cache
+
+from craft_model import load_belief
+from pipelines.pretrain import PretrainConfig, pretrain
+
+TINY = {"d_model": 32, "n_heads": 2, "ffn_dim": 64}
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def tiny(datasets, out, **kw) -> PretrainConfig:
+    defaults = dict(steps=6, batch_size=2, context_len=40, log_every=2, checkpoint_every=3,
+                    val_fraction=0.5, model=TINY if kw.get("belief", "craft").startswith(
+                        "craft") else {"hidden_size": 16}, show_progress=False, device="cpu")
+    return PretrainConfig(datasets=[str(d) for d in datasets], out=out, **{**defaults, **kw})
+
+
+def weights(run):
+    return load_file(str(run / "checkpoints" / "last" / "model.safetensors"))
+
+
+def test_run_writes_what_it_promises(small_collection, tmp_path):
+    run = pretrain(tiny([small_collection], tmp_path / "run"))
+    config = json.loads((run / "config.json").read_text())
+    assert config["belief"] == "craft" and config["model_config"]["d_model"] == 32
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    train = [x for x in lines if "loss" in x]
+    assert [x["step"] for x in train] == [2, 4, 6]
+    assert {"step", "loss", "reward_mse", "kl", "tokens_per_s"} <= set(train[0])
+    assert any("val_loss" in x for x in lines)
+    assert list((run / "tensorboard").glob("events.out.tfevents.*"))
+    assert (run / "checkpoints" / "last").resolve().name == "step-0000006"
+    assert json.loads((run / "eval.json").read_text())["validation"]["loss"] > 0
+    belief = load_belief(run)  # a run dir: checkpoints/last, rebuilt without flags
+    assert belief.model_type == "craft" and belief.config.d_model == 32
+    # the statistics of the training data travel with the weights
+    assert torch.allclose(belief.state_std[36:39], torch.ones(3))
+
+
+def test_resume_reaches_the_uninterrupted_weights(small_collection, tmp_path):
+    whole = pretrain(tiny([small_collection], tmp_path / "whole"))
+    first = pretrain(tiny([small_collection], tmp_path / "split", steps=3))
+    resumed = pretrain(tiny([small_collection], first, resume=True))
+    a, b = weights(whole), weights(resumed)
+    assert set(a) == set(b) and all(torch.equal(a[k], b[k]) for k in a)
+    steps = [json.loads(x)["step"] for x in (resumed / "metrics.jsonl").read_text().splitlines()
+             if "loss" in json.loads(x)]
+    assert steps == [2, 3, 4, 6]  # the first part ended (and logged) at step 3
+    with pytest.raises(ValueError, match="exists; pass --resume"):
+        pretrain(tiny([small_collection], whole))
+    with pytest.raises(ValueError, match="other settings: lr"):
+        pretrain(tiny([small_collection], whole, lr=5e-4, resume=True, steps=9))
+
+
+def test_kill_never_leaves_a_half_written_last(small_collection, tmp_path):
+    run = tmp_path / "killed"
+    args = [sys.executable, "-m", "cli.main", "pretrain", str(small_collection), "--out",
+            str(run), "--steps", "100000", "--batch-size", "2", "--context-len", "40",
+            "--checkpoint-every", "1", "--log-every", "1", "--device", "cpu", "--quiet",
+            "--model", "d_model=32", "--model", "n_heads=2", "--model", "ffn_dim=64"]
+    proc = subprocess.Popen(args, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 120
+        while not list((run / "checkpoints").glob("step-*")) if run.exists() else True:
+            assert proc.poll() is None, proc.stderr.read()
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        time.sleep(0.5)  # checkpoints are being written every step now
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    last = run / "checkpoints" / "last"
+    belief = load_belief(last)  # complete: config, weights and trainer state all there
+    assert (last / "trainer_state.pt").is_file() and belief.model_type == "craft"
+    done = int(last.resolve().name[5:])
+    steps_at = args.index("--steps") + 1
+    args[steps_at] = str(done + 2)
+    result = invoke_craft(*args[3:], "--resume")
+    assert result.exit_code == 0, result.output
+    assert last.resolve().name == f"step-{done + 2:07d}"
+    logged = [json.loads(x)["step"] for x in (run / "metrics.jsonl").read_text().splitlines()
+              if "loss" in json.loads(x)]
+    assert logged == list(range(1, done + 3))  # nothing lost or doubled around the kill
+
+
+@pytest.mark.parametrize("belief", ["gru", "varibad", "craft-sd"])
+def test_every_model_pretrains(small_collection, tmp_path, belief):
+    run = pretrain(tiny([small_collection], tmp_path / belief, belief=belief, steps=2,
+                        checkpoint_every=2))
+    assert load_belief(run, expected_type=belief).model_type == belief
+    with pytest.raises(ValueError, match=f"holds a '{belief}' belief model, expected 'craft'"):
+        load_belief(run, expected_type="craft")
+
+
+def test_foreign_schema_with_images_pretrains_with_state_key(tmp_path):
+    root = foreign_dataset(tmp_path / "foreign")
+    run = pretrain(tiny([root], tmp_path / "run", state_key="observation.environment_state",
+                        steps=2, checkpoint_every=2, context_len=None))
+    assert load_belief(run).config.state_dim == 39
+    result = invoke_craft("pretrain", root, "--out", tmp_path / "bad", "--state-key",
+                          "observation.nothing", "--steps", "2")
+    assert result.exit_code == 2 and "its columns are:" in result.stderr
+    assert "observation.environment_state" in result.stderr
+
+
+def test_hub_repo_id_offline(small_collection, tmp_path, monkeypatch):
+    home = tmp_path / "home"
+    place_in_hub_cache(small_collection, home, "someone/metaworld-small")
+    monkeypatch.setenv("HF_LEROBOT_HOME", str(home))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    run = pretrain(tiny(["someone/metaworld-small"], tmp_path / "run", steps=2,
+                        checkpoint_every=2))
+    assert json.loads((run / "config.json").read_text())["data"]["frames"] == 160
+
+
+def test_bad_input(small_collection, tmp_path):
+    root = foreign_dataset(tmp_path / "nan", with_nan_in=2, images=False)
+    result = invoke_craft("pretrain", root, "--out", tmp_path / "r1", "--state-key",
+                          "observation.environment_state")
+    assert result.exit_code == 2 and "episode 2" in result.stderr
+    result = invoke_craft("pretrain", small_collection, "--out", tmp_path / "r2",
+                          "--context-len", "20000")
+    assert result.exit_code == 2 and "longer than the craft model allows" in result.stderr
+    result = invoke_craft("pretrain", small_collection, "--out", tmp_path / "r3",
+                          "--belief", "transformer")
+    assert result.exit_code == 2 and "valid: craft" in result.stderr
+    assert not any((tmp_path / r).exists() for r in ("r1", "r2", "r3"))
