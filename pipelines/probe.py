@@ -80,7 +80,7 @@ def _batches(lengths: np.ndarray, batch_frames: int) -> list[np.ndarray]:
 
 @torch.no_grad()
 def _read_batch(belief: BeliefModel, data: ContextData, contexts: np.ndarray,
-                lengths: np.ndarray, positions: np.ndarray) -> dict[str, np.ndarray]:
+                lengths: np.ndarray, positions: np.ndarray) -> dict[str, torch.Tensor]:
     """Infer one batch of contexts, truncated to ``lengths`` frames and right-padded."""
     device, dtype = belief.state_mean.device, belief.state_mean.dtype
     T = int(lengths.max())
@@ -217,9 +217,9 @@ def _with_bias(x: np.ndarray) -> np.ndarray:
 
 def r2_score(y: np.ndarray, pred: np.ndarray) -> float | None:
     """1 - SSE / SST per column, averaged over the columns that vary; None if none does."""
-    y, pred = y.reshape(len(y), -1), pred.reshape(len(pred), -1)
     if len(y) < 2:
         return None
+    y, pred = y.reshape(len(y), -1), pred.reshape(len(pred), -1)
     sst = ((y - y.mean(0)) ** 2).sum(0)
     varies = sst > len(y) * MIN_STD**2
     if not varies.any():
@@ -358,9 +358,9 @@ def format_probe(result: dict) -> str:
                        for j, (c, w) in enumerate(zip(row, widths, strict=True))).rstrip()
              for row in rows]
     title = " on ".join(str(result[k]) for k in ("run", "dataset") if k in result)
-    footer = (f"chance accuracy (majority task) {result['chance']:.3f}; "
-              f"{len(result['tasks'])} task(s): {', '.join(result['tasks'])}; "
-              f"{result['folds']} folds of held-out variations; '-': not computable "
-              f"(no goals, constant target or too few variations)")
+    footer = [f"chance accuracy (majority task): {result['chance']:.3f}; "
+              f"{len(result['tasks'])} task(s): {', '.join(result['tasks'])}",
+              f"{result['folds']} folds of held-out task variations; '-': not computable "
+              f"(no goals, constant target or too few variations)"]
     head = [f"probe of {result['model_type']} belief" + (f": {title}" if title else "")]
-    return "\n".join(head + lines + [footer])
+    return "\n".join(head + lines + footer)

@@ -1,0 +1,253 @@
+"""Linear probes of belief latents: the fold split, the probes themselves, and end to end."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from craft_data.contexts import ContextData
+from craft_model import arrival_rewards, build_belief, save_belief
+from pipelines.probe import (
+    cross_val_accuracy,
+    cross_val_r2,
+    format_probe,
+    grouped_folds,
+    probe_beliefs,
+    probe_run,
+    r2_score,
+    read_beliefs,
+)
+
+torch.set_num_threads(1)
+S, A = 6, 2
+SMALL_MODELS = {
+    "gru": dict(hidden_size=16, state_embed_dim=8, reward_embed_dim=8),
+    "craft": dict(d_model=16, n_heads=2, ffn_dim=32, state_embed_dim=8, reward_embed_dim=8),
+    "varibad": dict(hidden_size=16, state_embed_dim=8, reward_embed_dim=8, action_embed_dim=4),
+}
+SMALL_DECODERS = dict(reward_decoder_layers=(16,), state_decoder_layers=(16,))
+
+
+def tiny_belief(model: str = "gru", state_dim: int = S, action_dim: int = A):
+    torch.manual_seed(0)
+    return build_belief(model, state_dim=state_dim, action_dim=action_dim, **SMALL_MODELS[model],
+                        **SMALL_DECODERS)
+
+
+def synthetic(tasks: int = 2, variations: int = 4, per_variation: int = 2,
+              lengths: tuple[int, ...] = (30,), episode_len: int = 15, goals: bool = True,
+              seed: int = 0) -> ContextData:
+    """Contexts whose rewards reveal the task (reward level = task index) and, a little, the
+    goal's x; states are noise that shows neither. Goal z is constant (as for push-v3)."""
+    rng = np.random.default_rng(seed)
+    states, rewards, resets, lasts, goal_rows = [], [], [], [], []
+    starts, ctx_lengths, ctx_tasks, ctx_groups = [], [], [], []
+    frame, context = 0, 0
+    for k in range(tasks):
+        for v in range(variations):
+            goal = np.r_[rng.uniform(-1, 1, 2), 0.5]
+            for _ in range(per_variation):
+                n = lengths[context % len(lengths)]
+                t = np.arange(n)
+                states.append(rng.normal(0, 0.1, (n, S)))
+                rewards.append(k + 0.3 * goal[0] + rng.normal(0, 0.05, n))
+                resets.append(t % episode_len == 0)
+                lasts.append((t % episode_len == episode_len - 1) | (t == n - 1))
+                goal_rows.append(np.tile(goal, (n, 1)))
+                starts.append(frame)
+                ctx_lengths.append(n)
+                ctx_tasks.append(f"task-{k}")
+                ctx_groups.append(k * variations + v)
+                frame += n
+                context += 1
+    return ContextData(
+        states=np.concatenate(states).astype(np.float32),
+        next_rewards=np.concatenate(rewards).astype(np.float32),
+        resets=np.concatenate(resets), episode_last=np.concatenate(lasts),
+        context_starts=np.array(starts, np.int64), context_lengths=np.array(ctx_lengths),
+        context_tasks=ctx_tasks, context_groups=np.array(ctx_groups, np.int64),
+        actions=rng.uniform(-1, 1, (frame, A)).astype(np.float32),
+        goals=np.concatenate(goal_rows).astype(np.float32) if goals else None,
+    )
+
+
+# ------------------------------------------------------------------ folds
+
+
+def test_folds_hold_out_whole_variations_deterministically():
+    rng = np.random.default_rng(1)
+    groups = rng.integers(0, 23, 200)  # several contexts per variation
+    labels = groups % 3  # a variation belongs to one task
+    fold = grouped_folds(groups, labels, folds=5, seed=0)
+    for g in np.unique(groups):
+        assert len(np.unique(fold[groups == g])) == 1, "a variation was split across folds"
+    assert set(fold) == set(range(5))
+    np.testing.assert_array_equal(fold, grouped_folds(groups, labels, 5, seed=0))
+    assert not np.array_equal(fold, grouped_folds(groups, labels, 5, seed=1))
+    for k in range(3):  # each task has >= 5 variations: it is in every fold
+        assert set(fold[labels == k]) == set(range(5))
+    # fewer variations than folds: one fold per variation
+    assert sorted(set(grouped_folds(np.array([4, 4, 9]), np.zeros(3, int), 5, 0))) == [0, 1]
+    with pytest.raises(ValueError, match="at least 2"):
+        grouped_folds(np.array([3, 3, 3]), np.zeros(3, int), 5, 0)
+
+
+# ------------------------------------------------------------------ probes
+
+
+def blobs(n_groups: int = 30, per_group: int = 2, dim: int = 4, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    groups = np.repeat(np.arange(n_groups), per_group)
+    labels = groups % 3
+    fold = grouped_folds(groups, labels, 5, seed)
+    return rng, groups, labels, fold, dim
+
+
+def test_classifier_separates_classes_and_not_noise():
+    rng, groups, labels, fold, dim = blobs()
+    centres = rng.normal(0, 5, (3, dim))
+    x = centres[labels] + rng.normal(0, 0.5, (len(labels), dim))
+    assert cross_val_accuracy(x, labels, fold, 3) >= 0.98
+    noise = rng.normal(0, 1, (len(labels), dim))
+    assert cross_val_accuracy(noise, labels, fold, 3) < 0.6  # chance is 1/3
+
+
+def test_ridge_r2_linear_noise_and_constant_dims():
+    rng, groups, labels, fold, dim = blobs(n_groups=100)
+    x = rng.normal(0, 1, (len(groups), dim))
+    y = x @ rng.normal(0, 1, (dim, 2)) + rng.normal(0, 0.01, (len(groups), 2))
+    assert cross_val_r2(x, y, fold) > 0.99
+    assert abs(cross_val_r2(rng.normal(0, 1, (len(groups), dim)), y, fold)) < 0.15
+    with_constant = np.c_[y, np.full(len(y), 0.7)]  # a constant goal dim: left out, no NaN
+    assert cross_val_r2(x, with_constant, fold) == pytest.approx(cross_val_r2(x, y, fold))
+    assert r2_score(np.ones((5, 3)), np.zeros((5, 3))) is None
+    assert r2_score(np.array([0.0, 1.0, 2.0]), np.array([0.0, 1.0, 2.0])) == 1.0
+
+
+# ------------------------------------------------------------------ probe_beliefs
+
+
+@pytest.mark.parametrize("model", ["craft", "varibad"])
+def test_read_beliefs_matches_one_context_at_a_time(model):
+    """Batching, right-padding and cutting contexts after the last position change nothing."""
+    data = synthetic(lengths=(30, 12, 21))
+    belief = tiny_belief(model).eval()
+    positions = [1, 5, 11, 20]
+    readout = read_beliefs(belief, data, positions, batch_frames=40)  # several batches
+    for c in range(data.num_contexts):
+        frames = slice(data.context_starts[c], data.context_starts[c] + data.context_lengths[c])
+        resets = torch.as_tensor(data.resets[frames])[None]
+        with torch.no_grad():
+            mu, _ = belief.infer(torch.as_tensor(data.states[frames])[None],
+                                 arrival_rewards(torch.as_tensor(data.next_rewards[frames])[None],
+                                                 resets), resets,
+                                 torch.as_tensor(data.actions[frames])[None])
+        for i, p in enumerate(positions):
+            if p >= data.context_lengths[c]:
+                assert np.isnan(readout.mu[c, i]).all() and np.isnan(readout.running[c, i]).all()
+                continue
+            np.testing.assert_allclose(readout.mu[c, i], mu[0, p], atol=1e-5)
+            np.testing.assert_allclose(readout.running[c, i], mu[0, 1:p + 1].mean(0), atol=1e-5)
+
+
+class NextStateDecoder(torch.nn.Module):
+    """Predicts r_{j+1} as s_{j+1}[0]: exact when rewards are made so, wrong if misaligned."""
+
+    def forward(self, belief, state, next_state, action):
+        return next_state[..., 0]
+
+
+def test_reward_r2_decodes_transition_into_position():
+    data = synthetic(lengths=(30,), episode_len=10)
+    # r_{t+1} = s_{t+1}[0] inside episodes; a wild value where the pair crosses an episode end
+    data.next_rewards[:-1] = data.states[1:, 0]
+    data.next_rewards[data.episode_last] = 100.0
+    belief = tiny_belief("gru")  # identity normalisation: the decoder sees raw states
+    belief.reward_decoder = NextStateDecoder()
+    result = probe_beliefs(belief, data, positions=(1, 5, 10, 20, 29))
+    assert result["reward_r2"][1] == pytest.approx(1.0) and result["reward_r2"][5] == 1.0
+    assert result["reward_r2"][10] is None  # frame 9 ends an episode: no transition
+    assert result["reward_r2"][29] == pytest.approx(1.0)
+
+
+def test_probe_beliefs_keys_positions_and_determinism():
+    data = synthetic(variations=10, lengths=(30, 12))  # alternate contexts are short
+    belief = tiny_belief("gru")
+    result = probe_beliefs(belief, data, positions=(1, 10, 20, 100, 1000), seed=0)
+    assert result["positions"] == [1, 10, 20]  # 100 and 1000: beyond every context
+    for metric in ("accuracy", "accuracy_mean", "goal_r2", "goal_r2_mean", "reward_r2"):
+        assert list(result[metric]) == [1, 10, 20]
+        assert all(v is None or np.isfinite(v) for v in result[metric].values())
+    assert result["contexts"] == {1: 40, 10: 40, 20: 20}
+    assert result["variations"] == {1: 20, 10: 20, 20: 20}
+    assert result["tasks"] == ["task-0", "task-1"] and result["chance"] == 0.5
+    assert result["folds"] == 5 and result["model_type"] == "gru"
+    assert 0.0 <= result["accuracy"][1] <= 1.0
+    # output 1 has seen no reward yet (rho_0 is a reset), output 10 has seen nine
+    assert result["accuracy"][10] >= 0.9 and result["accuracy_mean"][10] >= 0.9
+    assert result["accuracy_mean"][1] == result["accuracy"][1]  # a mean of one output
+    assert belief.training  # build_belief's mode is restored
+    again = probe_beliefs(belief, data, positions=(1, 10, 20, 100, 1000), seed=0)
+    assert json.dumps(again) == json.dumps(result)
+    table = format_probe(result)
+    assert "p=20" in table and "accuracy_mean" in table and "chance" in table
+
+
+@pytest.mark.parametrize("model", ["craft", "varibad"])
+def test_probe_beliefs_other_models(model):
+    result = probe_beliefs(tiny_belief(model), synthetic(), positions=(1, 10), folds=3)
+    assert result["folds"] == 3 and result["model_type"] == model
+    assert all(np.isfinite(result[m][10]) for m in ("accuracy", "goal_r2", "reward_r2"))
+
+
+def test_probe_without_goals_and_errors():
+    belief = tiny_belief("gru")
+    result = probe_beliefs(belief, synthetic(goals=False), positions=(1, 10))
+    assert result["goal_r2"] is None and result["goal_r2_mean"] is None
+    assert result["accuracy"][10] is not None
+    assert "goal_r2" in format_probe(result)
+    with pytest.raises(ValueError, match="at least 2"):
+        probe_beliefs(belief, synthetic(tasks=1, variations=1), positions=(1,))
+    with pytest.raises(ValueError, match="beyond every context"):
+        probe_beliefs(belief, synthetic(), positions=(30, 500))
+    with pytest.raises(ValueError, match=">= 1"):
+        probe_beliefs(belief, synthetic(), positions=(0, 10))
+    with pytest.raises(ValueError, match="dimensions"):
+        probe_beliefs(tiny_belief("gru", state_dim=S + 1), synthetic(), positions=(1,))
+    data = synthetic()
+    data.actions = None
+    with pytest.raises(ValueError, match="with_actions"):
+        probe_beliefs(tiny_belief("varibad"), data, positions=(1,))
+
+
+# ------------------------------------------------------------------ probe_run
+
+
+@pytest.fixture(scope="module")
+def reach_collection(tmp_path_factory):
+    from pipelines.collect import CollectConfig, collect
+
+    out = tmp_path_factory.mktemp("probe") / "reach"
+    collect(CollectConfig(out=out, benchmark="reach-v3", split="train", variations=4,
+                          meta_episodes=1, episodes_per_meta=2, max_steps=30, workers=1),
+            show_progress=False)
+    return out
+
+
+@pytest.mark.parametrize("model", ["gru", "varibad"])
+def test_probe_run_end_to_end(reach_collection, tmp_path, model):
+    run = tmp_path / "run"
+    save_belief(tiny_belief(model, state_dim=39, action_dim=4), run / "checkpoints" / "last")
+    result = probe_run(run, reach_collection, positions=(1, 10, 100), seed=0)
+    assert result["positions"] == [1, 10]  # contexts are 2 x 30 frames
+    assert result["tasks"] == ["reach-v3"] and result["chance"] == 1.0
+    assert result["contexts"] == {1: 4, 10: 4} and result["variations"] == {1: 4, 10: 4}
+    assert result["folds"] == 4 and result["accuracy"][10] == 1.0  # one task
+    assert all(np.isfinite(result[m][10]) for m in ("goal_r2", "goal_r2_mean", "reward_r2"))
+    assert result["run"] == str(run) and result["dataset"] == str(reach_collection)
+    json.dumps(result)
+    table = format_probe(result)
+    assert table.splitlines()[1].split() == ["metric", "p=1", "p=10"]
