@@ -15,18 +15,21 @@ import shutil
 import tempfile
 import time
 import warnings
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 from pathlib import Path
 
-import numpy as np
-from metaworld.env_dict import ALL_V3_ENVIRONMENTS
-from metaworld.policies import ENV_POLICY_MAP
-
-from craft_data.benchmarks import load_benchmark
-from craft_data.rollout import GOAL_SLICE
-from pipelines.collect import CollectConfig, collect
+# Heavy imports stay inside functions: spawned workers re-import this module, and a worker of
+# `craft collect` imports only MetaWorld and numpy (as it does under the CLI).
 
 
 def plain_loop(tasks, episodes: int, max_steps: int) -> tuple[int, float]:
+    import numpy as np
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+    from metaworld.policies import ENV_POLICY_MAP
+
+    from craft_data.rollout import GOAL_SLICE
+
     start = time.perf_counter()
     frames = 0
     with warnings.catch_warnings():
@@ -47,7 +50,20 @@ def plain_loop(tasks, episodes: int, max_steps: int) -> tuple[int, float]:
     return frames, time.perf_counter() - start
 
 
+def parallel_plain_loops(tasks, episodes: int, max_steps: int, processes: int
+                         ) -> tuple[int, float]:
+    """The plain loop split over processes, nothing written: the machine's ceiling."""
+    shares = [tasks[i::processes] for i in range(processes)]
+    start = time.perf_counter()
+    with ProcessPoolExecutor(processes, mp_context=get_context("spawn")) as pool:
+        frames = sum(f for f, _ in pool.map(plain_loop, shares, [episodes] * processes,
+                                           [max_steps] * processes))
+    return frames, time.perf_counter() - start
+
+
 def timed_collect(out: Path, workers: int, args) -> tuple[int, float]:
+    from pipelines.collect import CollectConfig, collect
+
     config = CollectConfig(out=out, benchmark=args.benchmark, split="all",
                            variations=args.variations, episodes_per_meta=args.episodes,
                            max_steps=args.max_steps, workers=workers, seed=args.seed)
@@ -64,6 +80,7 @@ def main() -> None:
     parser.add_argument("--max-steps", type=int, default=500)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
+    from craft_data.benchmarks import load_benchmark
 
     tasks = load_benchmark(args.benchmark, "all", args.variations, args.seed)  # built once
     rows = [("plain loop (1 process)", *plain_loop(tasks, args.episodes, args.max_steps))]
@@ -74,6 +91,8 @@ def main() -> None:
                          *timed_collect(tmp / f"w{workers}", workers, args)))
     finally:
         shutil.rmtree(tmp)
+    rows.append(("plain loop, 2 processes", *parallel_plain_loops(tasks, args.episodes,
+                                                                   args.max_steps, 2)))
 
     base = rows[0][1] / rows[0][2]
     print(f"workload: {args.benchmark}, {len(tasks)} tasks x {args.variations} variations x "
@@ -82,7 +101,8 @@ def main() -> None:
     for name, frames, seconds in rows:
         rate = frames / seconds
         print(f"{name:28} {frames:>9,} {seconds:>8.1f} {rate:>9,.0f} {rate / base:>9.2f}")
-    print("goals: --workers 1 >= 0.90 x plain, --workers 2 >= 1.70 x plain")
+    print("goals: --workers 1 >= 0.90 x plain, --workers 2 >= 1.70 x plain; the last row is "
+          "what 2 processes can simulate here with nothing written")
 
 
 if __name__ == "__main__":
