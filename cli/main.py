@@ -172,6 +172,27 @@ def pretrain(
     typer.echo(f"run in {run}: checkpoints/last, metrics.jsonl, eval.json")
 
 
+@app.command()
+def probe(
+    run: Annotated[str, typer.Argument(help="A pretraining run or checkpoint directory.")],
+    dataset: Annotated[str, typer.Argument(help="A local dataset directory or hub repo id.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+    state_key: Annotated[str, typer.Option(help="Column holding the state.")] =
+        "observation.state",
+    reward_key: Annotated[str, typer.Option(help="Column holding the reward.")] = "next.reward",
+    positions: Annotated[str, typer.Option(help="Context positions, comma-separated.")] =
+        "1,10,100,500,1000",
+    seed: Annotated[int, typer.Option()] = 0,
+) -> None:
+    """Is the belief any good? Linear probes of the latent for task and hidden goal."""
+    from pipelines.probe import format_probe, probe_run
+
+    where = tuple(int(p) for p in parse_floats(positions, "--positions"))
+    result = run_or_fail(lambda: probe_run(run, dataset, state_key=state_key,
+                                           reward_key=reward_key, positions=where, seed=seed))
+    typer.echo(json.dumps(result, indent=2) if as_json else format_probe(result))
+
+
 def main() -> None:
     app()
 

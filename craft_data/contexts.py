@@ -69,6 +69,19 @@ class ContextData:
         is_val = np.isin(self.context_groups, val_groups)
         return np.flatnonzero(~is_val), np.flatnonzero(is_val)
 
+    def select(self, contexts: np.ndarray) -> ContextData:
+        """A ContextData of only ``contexts`` (their frames copied, in order)."""
+        frames = self.frame_indices(contexts)
+        lengths = self.context_lengths[contexts]
+        return ContextData(
+            states=self.states[frames], next_rewards=self.next_rewards[frames],
+            resets=self.resets[frames], episode_last=self.episode_last[frames],
+            context_starts=np.r_[0, np.cumsum(lengths)[:-1]].astype(np.int64),
+            context_lengths=lengths, context_tasks=[self.context_tasks[c] for c in contexts],
+            context_groups=self.context_groups[contexts],
+            actions=None if self.actions is None else self.actions[frames],
+            goals=None if self.goals is None else self.goals[frames], sources=self.sources)
+
     def frame_indices(self, contexts: np.ndarray) -> np.ndarray:
         return np.concatenate([np.arange(self.context_starts[c],
                                          self.context_starts[c] + self.context_lengths[c])

@@ -25,6 +25,7 @@ from craft_data.contexts import (
     sample_windows,
 )
 from craft_model import MODEL_TYPES, BeliefModel, build_belief, load_belief, save_belief
+from pipelines.probe import probe_beliefs
 from pipelines.progress import StepProgress
 from pipelines.run_dir import (
     MetricsLog,
@@ -132,7 +133,7 @@ class PretrainData:
 
 def prepare_data(config: PretrainConfig) -> PretrainData:
     data = load_contexts(config.datasets, config.state_key, config.reward_key,
-                         with_actions=needs_actions(config.belief))
+                         with_actions=needs_actions(config.belief), with_goals=True)
     train, val = data.split_by_group(config.val_fraction, config.seed)
     if len(train) == 0:
         raise ValueError("no training contexts left after holding out validation variations")
@@ -293,8 +294,15 @@ def pretrain(config: PretrainConfig) -> Path:
 
 def evaluate(belief: BeliefModel, prepared: PretrainData, config: PretrainConfig,
              device: torch.device) -> dict:
-    """``eval.json``: validation ELBO terms and, where the probe applies, its table."""
+    """``eval.json``: the validation split's ELBO terms and ``craft probe`` table."""
+    val = prepared.data.select(prepared.val)
     result: dict = {"validation": validation_losses(belief, prepared, config.val_windows,
                                                     config.seed, device, config.batch_size),
-                    "val_contexts": len(prepared.val)}
+                    "val_contexts": len(prepared.val),
+                    "val_variations": len(np.unique(val.context_groups))}
+    try:
+        result["probe"] = probe_beliefs(belief, val, seed=config.seed)
+    except ValueError as e:  # e.g. fewer than 2 held-out variations: say why, keep the rest
+        result["probe"] = None
+        result["probe_skipped"] = str(e)
     return result

@@ -7,8 +7,25 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny models run fastest on one thread, and then do not fight other processes for cores."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def tiny_sizes(model: str) -> dict:
+    """Belief sizes small enough for a test to train in well under a second on a CPU."""
+    if model in ("gru", "varibad"):
+        return dict(hidden_size=16, state_embed_dim=8, reward_embed_dim=4)
+    return dict(d_model=16, n_heads=2, ffn_dim=32, state_embed_dim=8, reward_embed_dim=4)
 
 
 def run_craft(*args: str, check: bool = True, **kwargs) -> subprocess.CompletedProcess:

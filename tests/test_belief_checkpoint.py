@@ -6,6 +6,7 @@ import json
 
 import pytest
 import torch
+from conftest import tiny_sizes
 
 from craft_model import (
     CraftConfig,
@@ -21,19 +22,8 @@ MODELS = ["craft", "craft-sd", "gru", "varibad"]
 S, A = 4, 2
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny models run fastest on one thread, and then do not fight other processes for cores."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def tiny(name: str, **overrides):
-    sizes = dict(d_model=16, n_heads=2, ffn_dim=32)
-    if name in ("gru", "varibad"):
-        sizes = dict(hidden_size=16)
+    sizes = tiny_sizes(name)
     return build_belief(name, state_dim=S, action_dim=A, **{**sizes, **overrides})
 
 

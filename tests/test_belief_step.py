@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from conftest import tiny_sizes
 
 from craft_model import arrival_rewards, build_belief
 
@@ -11,19 +12,8 @@ MODELS = ["craft", "craft-sd", "gru", "varibad"]
 S, A = 5, 2
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny models run fastest on one thread, and then do not fight other processes for cores."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def tiny(name: str):
-    sizes = dict(d_model=16, n_heads=2, ffn_dim=32, state_embed_dim=8, reward_embed_dim=4)
-    if name in ("gru", "varibad"):
-        sizes = dict(hidden_size=16, state_embed_dim=8, reward_embed_dim=4)
+    sizes = tiny_sizes(name)
     torch.manual_seed(0)
     belief = build_belief(name, state_dim=S, action_dim=A, reward_decoder_layers=(8,),
                           state_decoder_layers=(8,), **sizes)

@@ -22,14 +22,6 @@ from pipelines.pretrain import PretrainConfig, pretrain
 TINY = {"d_model": 32, "n_heads": 2, "ffn_dim": 64}
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def tiny(datasets, out, **kw) -> PretrainConfig:
     defaults = dict(steps=6, batch_size=2, context_len=40, log_every=2, checkpoint_every=3,
                     val_fraction=0.5, model=TINY if kw.get("belief", "craft").startswith(
@@ -52,7 +44,10 @@ def test_run_writes_what_it_promises(small_collection, tmp_path):
     assert any("val_loss" in x for x in lines)
     assert list((run / "tensorboard").glob("events.out.tfevents.*"))
     assert (run / "checkpoints" / "last").resolve().name == "step-0000006"
-    assert json.loads((run / "eval.json").read_text())["validation"]["loss"] > 0
+    evaluation = json.loads((run / "eval.json").read_text())
+    assert evaluation["validation"]["loss"] > 0
+    # one held-out variation cannot be cross-validated: the probe says so, the rest stays
+    assert evaluation["probe"] is None and "variations" in evaluation["probe_skipped"]
     belief = load_belief(run)  # a run dir: checkpoints/last, rebuilt without flags
     assert belief.model_type == "craft" and belief.config.d_model == 32
     # the statistics of the training data travel with the weights
@@ -147,3 +142,23 @@ def test_bad_input(small_collection, tmp_path):
                           "--belief", "transformer")
     assert result.exit_code == 2 and "valid: craft" in result.stderr
     assert not any((tmp_path / r).exists() for r in ("r1", "r2", "r3"))
+
+
+def test_probe_command_and_eval_probe(tmp_path):
+    from pipelines.collect import CollectConfig, collect
+
+    data = tmp_path / "reach"
+    collect(CollectConfig(out=data, benchmark="reach-v3", split="train", variations=6,
+                          episodes_per_meta=2, max_steps=30, workers=1), show_progress=False)
+    run = pretrain(tiny([data], tmp_path / "run", belief="gru", steps=4, checkpoint_every=4,
+                        val_fraction=0.5, context_len=None))
+    evaluation = json.loads((run / "eval.json").read_text())
+    assert evaluation["val_variations"] == 3
+    assert set(evaluation["probe"]["goal_r2"]) == {"1", "10"}  # positions inside 60 frames
+    result = invoke_craft("probe", run, data, "--json", "--positions", "1,10,59,500")
+    assert result.exit_code == 0, result.output
+    table = json.loads(result.stdout)
+    assert table["positions"] == [1, 10, 59] and table["tasks"] == ["reach-v3"]
+    assert table["chance"] == 1.0 and table["reward_r2"]["59"] is not None
+    text = invoke_craft("probe", run, data).stdout
+    assert "goal_r2_mean" in text and "p=100" in text

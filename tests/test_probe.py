@@ -21,7 +21,6 @@ from pipelines.probe import (
     read_beliefs,
 )
 
-torch.set_num_threads(1)
 S, A = 6, 2
 SMALL_MODELS = {
     "gru": dict(hidden_size=16, state_embed_dim=8, reward_embed_dim=8),
