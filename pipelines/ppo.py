@@ -1,0 +1,81 @@
+"""PPO's algorithmic pieces, kept apart from the rollout plumbing so they can be checked by hand.
+
+Meta-RL with Bayes-adaptive meta-episodes (the paper's Section 5.1): the return is optimised over
+the whole meta-episode H+ = n_H x H. An episode end inside a meta-episode is not terminal (the
+task, and the belief, carry on); the end of a meta-episode is a truncation, bootstrapped with the
+value of the state it stopped in (unlike cleanrl, which treats every end as terminal).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+
+@dataclass
+class PPOConfig:
+    """The paper's PPO settings (Table "... RL Hyperparameters"), plus what it leaves open."""
+
+    lr: float = 7e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.9  # the table's tau
+    clip: float = 0.1
+    entropy_coef: float = 1e-3
+    num_minibatches: int = 10
+    # Not in the paper's table: VariBAD's and SDVT's PPO defaults for MetaWorld.
+    update_epochs: int = 2
+    value_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    normalize_advantages: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("lr", "clip", "num_minibatches", "update_epochs", "max_grad_norm"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"PPO {name} must be positive, got {getattr(self, name)}")
+        for name in ("gamma", "gae_lambda"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"PPO {name} must be in [0, 1], got {getattr(self, name)}")
+        for name in ("entropy_coef", "value_coef"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"PPO {name} must be >= 0, got {getattr(self, name)}")
+
+
+def generalized_advantages(rewards: Tensor, values: Tensor, next_values: Tensor,
+                           terminated: Tensor, truncated: Tensor, gamma: float, lam: float
+                           ) -> tuple[Tensor, Tensor]:
+    """GAE(lambda) over a rollout of T steps and N environments, all tensors (T, N).
+
+    ``next_values[t]`` is V(s_{t+1}) of the state that step t reached, also where the rollout
+    was cut there (``truncated``: bootstrap with it, but do not carry advantages across);
+    ``terminated`` steps reached a true end, worth 0. Returns (advantages, returns).
+    """
+    not_terminal = 1.0 - terminated.float()
+    carry = not_terminal * (1.0 - truncated.float())  # advantage flows back through step t
+    deltas = rewards + gamma * not_terminal * next_values - values
+    advantages = torch.zeros_like(rewards)
+    running = torch.zeros_like(rewards[0])
+    for t in range(rewards.shape[0] - 1, -1, -1):
+        running = deltas[t] + gamma * lam * carry[t] * running
+        advantages[t] = running
+    return advantages, advantages + values
+
+
+def ppo_losses(new_logprob: Tensor, old_logprob: Tensor, advantages: Tensor, new_values: Tensor,
+               returns: Tensor, entropy: Tensor, config: PPOConfig) -> dict[str, Tensor]:
+    """The clipped surrogate, the value loss and the entropy bonus of one minibatch."""
+    if config.normalize_advantages and advantages.numel() > 1:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    ratio = torch.exp(new_logprob - old_logprob)
+    surrogate = torch.max(-advantages * ratio,
+                          -advantages * ratio.clamp(1 - config.clip, 1 + config.clip))
+    policy_loss = surrogate.mean()
+    value_loss = 0.5 * (new_values - returns).pow(2).mean()
+    entropy_bonus = entropy.mean()
+    loss = policy_loss + config.value_coef * value_loss - config.entropy_coef * entropy_bonus
+    with torch.no_grad():
+        clip_fraction = ((ratio - 1).abs() > config.clip).float().mean()
+        approx_kl = ((ratio - 1) - (new_logprob - old_logprob)).mean()
+    return {"loss": loss, "policy_loss": policy_loss, "value_loss": value_loss,
+            "entropy": entropy_bonus, "clip_fraction": clip_fraction, "approx_kl": approx_kl}
