@@ -1,0 +1,50 @@
+"""The PPO agent's networks: shapes, normalisation and gradient isolation from the belief."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from conftest import tiny_sizes
+
+from craft_model import build_belief
+from craft_model.configuration_policy import PolicyConfig
+from craft_model.modeling_policy import ActorCritic, RunningNorm
+
+
+def test_running_norm_matches_the_batch_statistics():
+    torch.manual_seed(0)
+    data = torch.randn(1000, 3) * torch.tensor([1.0, 5.0, 0.1]) + torch.tensor([2.0, -1.0, 0])
+    norm = RunningNorm(3)
+    for chunk in data.split(137):
+        norm.update(chunk)
+    assert torch.allclose(norm.mean.float(), data.mean(0), atol=1e-5)
+    assert torch.allclose(norm.var.float(), data.var(0, unbiased=False), rtol=1e-4)
+    assert norm(data).mean(0).abs().max() < 1e-4
+
+
+def test_actor_critic_shapes_and_log_probs():
+    policy = ActorCritic(PolicyConfig(state_dim=39, action_dim=4, belief_dim=5))
+    state, belief = torch.randn(7, 39), torch.randn(7, 10)
+    action, logp, value = policy.act(state, belief)
+    assert action.shape == (7, 4) and logp.shape == (7,) and value.shape == (7,)
+    new_logp, entropy, new_value = policy.evaluate(state, belief, action)
+    assert torch.allclose(new_logp, logp) and torch.allclose(new_value, value)
+    assert entropy.shape == (7,)
+    with pytest.raises(ValueError, match="with a belief input"):
+        policy.act(state, None)
+    plain = ActorCritic(PolicyConfig(state_dim=39, action_dim=4))
+    assert plain.act(state, None)[0].shape == (7, 4)
+
+
+def test_no_policy_gradient_reaches_the_belief():
+    torch.manual_seed(0)
+    belief_model = build_belief("craft", state_dim=6, **tiny_sizes("craft"))
+    policy = ActorCritic(PolicyConfig(state_dim=6, action_dim=2, belief_dim=5))
+    states = torch.randn(1, 8, 6)
+    resets = torch.zeros(1, 8, dtype=torch.bool)
+    mu, std = belief_model.infer(states, torch.randn(1, 8), resets)  # with autograd
+    logp, entropy, value = policy.evaluate(states[0], torch.cat([mu, std], -1)[0],
+                                           torch.randn(8, 2))
+    (logp.sum() + value.sum() + entropy.sum()).backward()
+    assert all(p.grad is None for p in belief_model.parameters())
+    assert policy.log_std.grad is not None
