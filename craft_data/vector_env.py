@@ -1,0 +1,188 @@
+"""Meta-episodes of MetaWorld tasks in parallel processes, several environments per process.
+
+Each environment runs ``episodes_per_meta`` (n_H) consecutive episodes of ``max_steps`` on one
+task variation, drawn uniformly from the given tasks, then draws another (Bayes-adaptive
+meta-episodes, the paper's Algorithm 1). Episodes have a fixed length, so every environment
+reaches its episode and meta-episode ends at the same step: a rollout of one meta-episode is
+exactly n_H x max_steps steps for all of them.
+
+Observations are MetaWorld's 39-d observation with the goal zeroed, as in the datasets of
+``craft collect``. The draws of environment k depend only on (seed, k), never on how the
+environments are spread over worker processes.
+
+    venv = MetaVectorEnv(tasks, num_envs=10, workers=2, episodes_per_meta=10)
+    obs = venv.reset()                       # (N, 39)
+    step = venv.step(actions)                # StepResult: next obs, reward, ends, success
+    venv.close()
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from craft_data.benchmarks import TaskVariations
+from craft_data.rollout import GOAL_SLICE
+
+SEED_STREAM = 7  # keeps the environments' draws apart from the collection's
+
+
+@dataclass
+class StepResult:
+    """What one step of every environment gave, arrays of leading size N."""
+
+    obs: np.ndarray  # (N, 39): the state to act in next (a new episode's first after an end)
+    reward: np.ndarray  # (N,) r_{t+1}
+    success: np.ndarray  # (N,) bool, info["success"] of this step
+    episode_end: np.ndarray  # (N,) bool: this step ended an episode
+    meta_end: np.ndarray  # (N,) bool: ... and its meta-episode (a truncation)
+    final_obs: np.ndarray  # (N, 39): the state this step reached (== obs unless an end)
+    tasks: list[str]  # task of each environment's next state
+    variations: np.ndarray  # (N,) variation index of each environment's next state
+
+
+class MetaEpisodeEnv:
+    """One environment of :class:`MetaVectorEnv` (runs inside a worker process)."""
+
+    def __init__(self, tasks: list[TaskVariations], index: int, episodes_per_meta: int,
+                 max_steps: int, seed: int) -> None:
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+        self.tasks, self.episodes_per_meta, self.max_steps = tasks, episodes_per_meta, max_steps
+        self._classes = ALL_V3_ENVIRONMENTS
+        self._envs: dict[str, object] = {}
+        self.rng = np.random.default_rng(np.random.SeedSequence(seed,
+                                                                spawn_key=(SEED_STREAM, index)))
+        self.env = None
+        self.task = self.variation = None
+
+    def _observe(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs, np.float32).copy()
+        obs[GOAL_SLICE] = 0.0
+        return obs
+
+    def _episode_reset(self) -> np.ndarray:
+        self.t = 0
+        obs, _ = self.env.reset(seed=int(self.rng.integers(2**31)))
+        return self._observe(obs)
+
+    def reset(self) -> np.ndarray:
+        """Start a meta-episode on a newly drawn task variation."""
+        task = self.tasks[self.rng.integers(len(self.tasks))]
+        self.variation = int(self.rng.integers(len(task.variations)))
+        self.task = task.name
+        if task.name not in self._envs:
+            self._envs[task.name] = self._classes[task.name]()
+        self.env = self._envs[task.name]
+        self.env.set_task(task.variations[self.variation])
+        self.env.max_path_length = max(self.env.max_path_length, self.max_steps)
+        self.variation += task.first_variation_index
+        self.episode = 0
+        return self._episode_reset()
+
+    def step(self, action: np.ndarray):
+        obs, reward, _terminated, _truncated, info = self.env.step(
+            np.clip(action, -1.0, 1.0).astype(np.float32))
+        self.t += 1
+        final = self._observe(obs)
+        episode_end = self.t >= self.max_steps
+        meta_end = False
+        next_obs = final
+        if episode_end:
+            self.episode += 1
+            meta_end = self.episode >= self.episodes_per_meta
+            next_obs = self.reset() if meta_end else self._episode_reset()
+        return (next_obs, float(reward), bool(info["success"]), episode_end, meta_end, final,
+                self.task, self.variation)
+
+
+def _worker(pipe, tasks, indices, episodes_per_meta, max_steps, seed) -> None:
+    warnings.simplefilter("ignore", UserWarning)
+    envs = [MetaEpisodeEnv(tasks, i, episodes_per_meta, max_steps, seed) for i in indices]
+    try:
+        while True:
+            command, payload = pipe.recv()
+            if command == "reset":
+                pipe.send([(e.reset(), e.task, e.variation) for e in envs])
+            elif command == "step":
+                pipe.send([e.step(a) for e, a in zip(envs, payload, strict=True)])
+            elif command == "close":
+                break
+    except (EOFError, KeyboardInterrupt):
+        pass
+    finally:
+        pipe.close()
+
+
+class MetaVectorEnv:
+    """``num_envs`` meta-episode environments over ``workers`` processes, stepped in lockstep."""
+
+    def __init__(self, tasks: list[TaskVariations], num_envs: int, workers: int,
+                 episodes_per_meta: int, max_steps: int = 500, seed: int = 0) -> None:
+        if num_envs < 1 or workers < 1:
+            raise ValueError(f"num_envs and workers must be >= 1, got {num_envs}, {workers}")
+        if not tasks:
+            raise ValueError("MetaVectorEnv needs at least one task")
+        self.num_envs = num_envs
+        self.max_steps, self.episodes_per_meta = max_steps, episodes_per_meta
+        workers = min(workers, num_envs)
+        self._slices = [list(range(num_envs))[w::workers] for w in range(workers)]
+        context = mp.get_context("spawn")
+        self._pipes, self._procs = [], []
+        for indices in self._slices:
+            parent, child = context.Pipe()
+            proc = context.Process(target=_worker, daemon=True, args=(
+                child, list(tasks), indices, episodes_per_meta, max_steps, seed))
+            proc.start()
+            child.close()
+            self._pipes.append(parent)
+            self._procs.append(proc)
+        self.tasks = [""] * num_envs
+        self.variations = np.zeros(num_envs, np.int64)
+
+    def _gather(self, replies) -> list:
+        out = [None] * self.num_envs
+        for indices, reply in zip(self._slices, replies, strict=True):
+            for i, item in zip(indices, reply, strict=True):
+                out[i] = item
+        return out
+
+    def reset(self) -> np.ndarray:
+        for pipe in self._pipes:
+            pipe.send(("reset", None))
+        items = self._gather([pipe.recv() for pipe in self._pipes])
+        self.tasks = [t for _, t, _ in items]
+        self.variations = np.array([v for _, _, v in items])
+        return np.stack([o for o, _, _ in items])
+
+    def step(self, actions: np.ndarray) -> StepResult:
+        actions = np.asarray(actions, np.float32)
+        for pipe, indices in zip(self._pipes, self._slices, strict=True):
+            pipe.send(("step", actions[indices]))
+        items = self._gather([pipe.recv() for pipe in self._pipes])
+        obs, reward, success, episode_end, meta_end, final, tasks, variations = zip(*items,
+                                                                                    strict=True)
+        self.tasks, self.variations = list(tasks), np.array(variations)
+        return StepResult(np.stack(obs), np.array(reward, np.float32), np.array(success),
+                          np.array(episode_end), np.array(meta_end), np.stack(final),
+                          list(tasks), self.variations)
+
+    def close(self) -> None:
+        for pipe in self._pipes:
+            try:
+                pipe.send(("close", None))
+            except (BrokenPipeError, OSError):
+                pass
+        for proc in self._procs:
+            proc.join(timeout=5)
+            if proc.is_alive():
+                proc.kill()
+
+    def __enter__(self) -> MetaVectorEnv:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
