@@ -8,10 +8,12 @@ exactly n_H x max_steps steps for all of them.
 
 Observations are MetaWorld's 39-d observation with the goal zeroed, as in the datasets of
 ``craft collect``. The draws of environment k depend only on (seed, k), never on how the
-environments are spread over worker processes.
+environments are spread over worker processes. A meta-episode's end does not reset: the caller
+starts the next one with ``reset()``, so that the random state saved between meta-episodes
+(``rng_states``) resumes the same draws.
 
     venv = MetaVectorEnv(tasks, num_envs=10, workers=2, episodes_per_meta=10)
-    obs = venv.reset()                       # (N, 39)
+    obs = venv.reset()                       # (N, 39): new meta-episodes
     step = venv.step(actions)                # StepResult: next obs, reward, ends, success
     venv.close()
 """
@@ -34,7 +36,8 @@ SEED_STREAM = 7  # keeps the environments' draws apart from the collection's
 class StepResult:
     """What one step of every environment gave, arrays of leading size N."""
 
-    obs: np.ndarray  # (N, 39): the state to act in next (a new episode's first after an end)
+    obs: np.ndarray  # (N, 39): the state to act in next (a new episode's first after an
+    # episode end; at a meta-episode end the state reached, the same as final_obs)
     reward: np.ndarray  # (N,) r_{t+1}
     success: np.ndarray  # (N,) bool, info["success"] of this step
     episode_end: np.ndarray  # (N,) bool: this step ended an episode
@@ -94,7 +97,8 @@ class MetaEpisodeEnv:
         if episode_end:
             self.episode += 1
             meta_end = self.episode >= self.episodes_per_meta
-            next_obs = self.reset() if meta_end else self._episode_reset()
+            if not meta_end:
+                next_obs = self._episode_reset()
         return (next_obs, float(reward), bool(info["success"]), episode_end, meta_end, final,
                 self.task, self.variation)
 
@@ -109,6 +113,12 @@ def _worker(pipe, tasks, indices, episodes_per_meta, max_steps, seed) -> None:
                 pipe.send([(e.reset(), e.task, e.variation) for e in envs])
             elif command == "step":
                 pipe.send([e.step(a) for e, a in zip(envs, payload, strict=True)])
+            elif command == "get_rng":
+                pipe.send([e.rng.bit_generator.state for e in envs])
+            elif command == "set_rng":
+                for e, state in zip(envs, payload, strict=True):
+                    e.rng.bit_generator.state = state
+                pipe.send(None)
             elif command == "close":
                 break
     except (EOFError, KeyboardInterrupt):
@@ -169,6 +179,18 @@ class MetaVectorEnv:
         return StepResult(np.stack(obs), np.array(reward, np.float32), np.array(success),
                           np.array(episode_end), np.array(meta_end), np.stack(final),
                           list(tasks), self.variations)
+
+    def rng_states(self) -> list[dict]:
+        """Each environment's random state, to resume its draws (between meta-episodes)."""
+        for pipe in self._pipes:
+            pipe.send(("get_rng", None))
+        return self._gather([pipe.recv() for pipe in self._pipes])
+
+    def set_rng_states(self, states: list[dict]) -> None:
+        for pipe, indices in zip(self._pipes, self._slices, strict=True):
+            pipe.send(("set_rng", [states[i] for i in indices]))
+        for pipe in self._pipes:
+            pipe.recv()
 
     def close(self) -> None:
         for pipe in self._pipes:
