@@ -116,13 +116,13 @@ def info(
                    f"{row['mean_return']:>11.1f}")
 
 
-def parse_overrides(items: list[str]) -> dict:
+def parse_overrides(items: list[str], option: str = "--model") -> dict:
     """``--model d_model=128 --model n_heads=2``: JSON values, bare strings otherwise."""
     overrides = {}
     for item in items:
         key, sep, value = item.partition("=")
         if not sep or not key:
-            fail(f"--model takes KEY=VALUE, got {item!r}")
+            fail(f"{option} takes KEY=VALUE, got {item!r}")
         try:
             overrides[key] = json.loads(value)
         except json.JSONDecodeError:
@@ -191,6 +191,76 @@ def probe(
     result = run_or_fail(lambda: probe_run(run, dataset, state_key=state_key,
                                            reward_key=reward_key, positions=where, seed=seed))
     typer.echo(json.dumps(result, indent=2) if as_json else format_probe(result))
+
+
+@app.command()
+def finetune(
+    ctx: typer.Context,
+    out: Annotated[Path | None, typer.Option(help="Run directory.")] = None,
+    belief: Annotated[str, typer.Option(
+        help="craft, craft-sd, gru, varibad, or none (plain PPO on the state).")] = "craft",
+    belief_init: Annotated[str | None, typer.Option(
+        help="Pretrained belief: a run dir, a checkpoint dir or a hub model id.")] = None,
+    belief_mode: Annotated[str, typer.Option(
+        help="frozen, finetune (pretrained, then online ELBO) or scratch (the paper's).")] =
+        "scratch",
+    benchmark: Annotated[str, typer.Option(
+        help="ML10, ML45, MT50 or one task such as reach-v3 (ML1); its training tasks.")] =
+        "ML10",
+    variations: Annotated[int, typer.Option(help="First N variations per task.")] = 50,
+    frames: Annotated[int, typer.Option(help="Environment steps in all.")] = 2_000_000,
+    num_envs: Annotated[int, typer.Option(help="Environments, one meta-episode each per "
+                                               "update.")] = 10,
+    episodes_per_meta: Annotated[int, typer.Option(help="n_H: episodes per meta-episode.")] =
+        10,
+    max_steps: Annotated[int, typer.Option(help="H: steps per episode.")] = 500,
+    workers: Annotated[int, typer.Option(help="Environment processes (0: one per core).")] = 0,
+    seed: Annotated[int, typer.Option()] = 0,
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda[:N].")] = "auto",
+    eval_every: Annotated[int, typer.Option(
+        help="Updates between evaluations on train and test tasks (0: none).")] = 0,
+    checkpoint_every: Annotated[int, typer.Option(help="Updates between checkpoints.")] = 5,
+    experience: Annotated[bool, typer.Option(
+        "--experience/--no-experience", help="Write RUN/experience/ (LeRobot data).")] = True,
+    normalize_rewards: Annotated[bool, typer.Option(
+        "--normalize-rewards/--no-normalize-rewards",
+        help="Divide rewards by the running std of the return.")] = True,
+    ppo: Annotated[list[str] | None, typer.Option(
+        help="PPO setting KEY=VALUE (repeatable), e.g. update_epochs=4.")] = None,
+    elbo: Annotated[list[str] | None, typer.Option(
+        help="Online ELBO setting KEY=VALUE (repeatable), e.g. updates=5.")] = None,
+    model: Annotated[list[str] | None, typer.Option(
+        help="Belief config override KEY=VALUE for a scratch belief (repeatable).")] = None,
+    config: Annotated[Path | None, typer.Option(
+        help="TOML file of these options ([finetune] table); flags given override it.")] =
+        None,
+    resume: Annotated[bool, typer.Option(help="Continue from the last checkpoint.")] = False,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+) -> None:
+    """Meta-train a PPO agent on ML-10 meta-episodes with a belief (frozen, finetuned or
+    from scratch); the belief never receives a policy gradient."""
+    from click.core import ParameterSource
+
+    from pipelines.finetune import config_from
+    from pipelines.finetune import finetune as run_finetune
+
+    values = dict(out=out, belief=belief, belief_init=belief_init, belief_mode=belief_mode,
+                  benchmark=benchmark, variations=variations, frames=frames, num_envs=num_envs,
+                  episodes_per_meta=episodes_per_meta, max_steps=max_steps, workers=workers,
+                  seed=seed, device=device, eval_every=eval_every,
+                  checkpoint_every=checkpoint_every, experience=experience,
+                  normalize_rewards=normalize_rewards,
+                  ppo=parse_overrides(ppo or [], "--ppo"),
+                  elbo=parse_overrides(elbo or [], "--elbo"),
+                  model=parse_overrides(model or [], "--model"), resume=resume)
+    # with --config, a flag counts only where it was given; otherwise every default applies
+    given = {k: v for k, v in values.items()
+             if config is None or ctx.get_parameter_source(k) in (
+                 ParameterSource.COMMANDLINE, ParameterSource.ENVIRONMENT)}
+    settings = run_or_fail(lambda: config_from(given, config))
+    settings.show_progress = not quiet
+    run = run_or_fail(lambda: run_finetune(settings))
+    typer.echo(f"run in {run}: checkpoints/last, metrics.jsonl, experience/")
 
 
 def main() -> None:

@@ -80,11 +80,14 @@ def _write_json_atomic(path: Path, obj: dict) -> None:
     os.replace(tmp, path)
 
 
-def _latest_commit(state: Path) -> tuple[int, Path] | None:
+def _latest_commit(state: Path, upto: int | None = None) -> tuple[int, Path] | None:
+    """The newest complete commit (of at most ``upto`` meta-episodes, if given)."""
     commits = state / "commits"
     done = [
         (int(p.name), p) for p in commits.glob("[0-9]*") if (p / "manifest.json").is_file()
     ] if commits.exists() else []
+    if upto is not None:
+        done = [d for d in done if d[0] <= upto]
     return max(done) if done else None
 
 
@@ -99,8 +102,12 @@ def _dataset_files(root: Path) -> dict[str, int]:
 class CollectionStore:
     """Appends staged meta-episodes to the dataset at ``root`` in order, with commits."""
 
-    def __init__(self, root: Path, repo_id: str, commit_every_frames: int) -> None:
+    def __init__(self, root: Path, repo_id: str, commit_every_frames: int,
+                 keep_commits: int = 1) -> None:
         self.root = Path(root)
+        # > 1: older commits stay, so that recover(upto=...) can roll back further (a trainer
+        # whose checkpoint lags the data it wrote)
+        self.keep_commits = keep_commits
         self.state = self.root / STATE_DIR
         self.repo_id = repo_id
         self.commit_every_frames = commit_every_frames
@@ -113,7 +120,7 @@ class CollectionStore:
 
     @classmethod
     def create(cls, root: Path, repo_id: str, features: dict, settings: dict,
-               commit_every_frames: int) -> CollectionStore:
+               commit_every_frames: int, keep_commits: int = 1) -> CollectionStore:
         """Create the dataset and its first commit in a sibling directory, then rename it into
         place: a kill during creation leaves no half-made ``root``."""
         root = Path(root)
@@ -123,20 +130,24 @@ class CollectionStore:
         dataset.finalize()
         _write_json_atomic(building / SETTINGS_FILE, settings)
         (building / STATE_DIR / "staging").mkdir(parents=True)
-        store = cls(building, repo_id, commit_every_frames)
+        store = cls(building, repo_id, commit_every_frames, keep_commits)
         store._record_commit(0)
         os.rename(building, root)
-        store = cls(root, repo_id, commit_every_frames)
+        store = cls(root, repo_id, commit_every_frames, keep_commits)
         store.dataset = resume_dataset(root, repo_id)
         return store
 
     @classmethod
-    def recover(cls, root: Path, repo_id: str, commit_every_frames: int) -> CollectionStore:
-        """Roll an interrupted collection back to its last commit and reopen it for writing."""
-        store = cls(root, repo_id, commit_every_frames)
-        commit = _latest_commit(store.state)
+    def recover(cls, root: Path, repo_id: str, commit_every_frames: int,
+                upto: int | None = None, keep_commits: int = 1) -> CollectionStore:
+        """Roll an interrupted collection back to its last commit (of at most ``upto``
+        meta-episodes, if given) and reopen it for writing."""
+        store = cls(root, repo_id, commit_every_frames, keep_commits)
+        commit = _latest_commit(store.state, upto)
         if commit is None:
-            raise CollectionError(f"{root} has no commit to resume from")
+            raise CollectionError(f"{root} has no commit to resume from"
+                                  + ("" if upto is None else f" with at most {upto} "
+                                     "meta-episodes"))
         store.committed, commit_dir = commit
         store.written = store.committed
         manifest = json.loads((commit_dir / "manifest.json").read_text())
@@ -157,8 +168,8 @@ class CollectionStore:
             in_state = p.relative_to(store.root).parts[0].startswith(STATE_DIR)
             if p.is_dir() and not in_state and not any(p.iterdir()):
                 p.rmdir()
-        for p in commit_dir.parent.iterdir():
-            if p != commit_dir:
+        for p in commit_dir.parent.iterdir():  # rolled-back commits, and unfinished ones
+            if not p.name.isdigit() or int(p.name) > store.committed:
                 shutil.rmtree(p)
         staging = staging_dir(store.root)
         staging.mkdir(exist_ok=True)
@@ -166,6 +177,22 @@ class CollectionStore:
             if ".tmp" in p.name or int(p.name[3:9]) < store.committed:
                 p.unlink()
         store.dataset = resume_dataset(store.root, repo_id)
+        return store
+
+    @classmethod
+    def reopen(cls, root: Path, repo_id: str, commit_every_frames: int, settings: dict,
+               keep_commits: int = 1) -> CollectionStore:
+        """Open a complete collection for more meta-episodes (its settings replaced)."""
+        root = Path(root)
+        status = collection_status(root)
+        if status is None or not status.complete:
+            raise CollectionError(f"{root} is not a complete collection")
+        _write_json_atomic(root / SETTINGS_FILE, settings)
+        store = cls(root, repo_id, commit_every_frames, keep_commits)
+        (store.state / "staging").mkdir(parents=True, exist_ok=True)
+        store.committed = store.written = status.total
+        store._record_commit(status.total)
+        store.dataset = resume_dataset(root, repo_id)
         return store
 
     # -- writing ---------------------------------------------------------------------------------
@@ -210,9 +237,11 @@ class CollectionStore:
         _write_json_atomic(tmp / "manifest.json",
                            {"committed": committed, "files": _dataset_files(self.root)})
         final = commits / f"{committed:06d}"
+        shutil.rmtree(final, ignore_errors=True)
         os.rename(tmp, final)
+        kept = sorted(p for p in commits.iterdir() if p.name.isdigit())[-self.keep_commits:]
         for p in commits.iterdir():
-            if p != final:
+            if p not in kept:
                 shutil.rmtree(p)
 
     def complete(self) -> None:

@@ -45,8 +45,10 @@ def _feature(dtype: str, shape: tuple[int, ...], names: list[str] | None = None)
     return {"dtype": dtype, "shape": shape, "names": names}
 
 
-def collection_features(state_dim: int, action_dim: int, record_actions: bool) -> dict:
-    """The LeRobot feature spec of a ``craft collect`` dataset."""
+def collection_features(state_dim: int, action_dim: int, record_actions: bool,
+                        noise_column: bool = True) -> dict:
+    """The LeRobot feature spec of a ``craft collect`` dataset (``noise_column`` False: a
+    learner's experience, whose actions are sampled, not noised)."""
     features = {
         "observation.state": _feature("float32", (state_dim,)),
         # Privileged: where the hidden goal was. For probes and analysis, never a model input.
@@ -61,7 +63,8 @@ def collection_features(state_dim: int, action_dim: int, record_actions: bool) -
     }
     for name, (dtype, _doc) in INDEX_COLUMNS.items():
         features[name] = _feature(dtype, (1,))
-    features["action_noise"] = _feature("float32", (1,))
+    if noise_column:
+        features["action_noise"] = _feature("float32", (1,))
     return features
 
 

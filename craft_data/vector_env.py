@@ -21,6 +21,7 @@ starts the next one with ``reset()``, so that the random state saved between met
 from __future__ import annotations
 
 import multiprocessing as mp
+import traceback
 import warnings
 from dataclasses import dataclass
 
@@ -45,6 +46,7 @@ class StepResult:
     final_obs: np.ndarray  # (N, 39): the state this step reached (== obs unless an end)
     tasks: list[str]  # task of each environment's next state
     variations: np.ndarray  # (N,) variation index of each environment's next state
+    goals: np.ndarray  # (N, 3) privileged goal of each next state: for records, never an input
 
 
 class MetaEpisodeEnv:
@@ -61,6 +63,7 @@ class MetaEpisodeEnv:
                                                                 spawn_key=(SEED_STREAM, index)))
         self.env = None
         self.task = self.variation = None
+        self.goal = np.zeros(3, np.float32)
 
     def _observe(self, obs: np.ndarray) -> np.ndarray:
         obs = np.asarray(obs, np.float32).copy()
@@ -70,6 +73,7 @@ class MetaEpisodeEnv:
     def _episode_reset(self) -> np.ndarray:
         self.t = 0
         obs, _ = self.env.reset(seed=int(self.rng.integers(2**31)))
+        self.goal = np.asarray(self.env._get_pos_goal(), np.float32)
         return self._observe(obs)
 
     def reset(self) -> np.ndarray:
@@ -100,31 +104,49 @@ class MetaEpisodeEnv:
             if not meta_end:
                 next_obs = self._episode_reset()
         return (next_obs, float(reward), bool(info["success"]), episode_end, meta_end, final,
-                self.task, self.variation)
+                self.task, self.variation, self.goal)
+
+
+@dataclass
+class WorkerError:
+    """What a worker sends instead of a reply when a command raised."""
+
+    traceback: str
 
 
 def _worker(pipe, tasks, indices, episodes_per_meta, max_steps, seed) -> None:
     warnings.simplefilter("ignore", UserWarning)
-    envs = [MetaEpisodeEnv(tasks, i, episodes_per_meta, max_steps, seed) for i in indices]
     try:
+        envs = [MetaEpisodeEnv(tasks, i, episodes_per_meta, max_steps, seed) for i in indices]
         while True:
-            command, payload = pipe.recv()
-            if command == "reset":
-                pipe.send([(e.reset(), e.task, e.variation) for e in envs])
-            elif command == "step":
-                pipe.send([e.step(a) for e, a in zip(envs, payload, strict=True)])
-            elif command == "get_rng":
-                pipe.send([e.rng.bit_generator.state for e in envs])
-            elif command == "set_rng":
-                for e, state in zip(envs, payload, strict=True):
-                    e.rng.bit_generator.state = state
-                pipe.send(None)
-            elif command == "close":
+            try:
+                command, payload = pipe.recv()
+            except (EOFError, KeyboardInterrupt):
                 break
-    except (EOFError, KeyboardInterrupt):
-        pass
+            try:
+                if not _serve(pipe, envs, command, payload):
+                    break
+            except Exception:  # noqa: BLE001 - reported to the parent, which raises
+                pipe.send(WorkerError(traceback.format_exc()))
     finally:
         pipe.close()
+
+
+def _serve(pipe, envs: list[MetaEpisodeEnv], command: str, payload) -> bool:
+    """Answer one command; False: stop."""
+    if command == "reset":
+        pipe.send([(e.reset(), e.task, e.variation, e.goal) for e in envs])
+    elif command == "step":
+        pipe.send([e.step(a) for e, a in zip(envs, payload, strict=True)])
+    elif command == "get_rng":
+        pipe.send([e.rng.bit_generator.state for e in envs])
+    elif command == "set_rng":
+        for e, state in zip(envs, payload, strict=True):
+            e.rng.bit_generator.state = state
+        pipe.send(None)
+    elif command == "close":
+        return False
+    return True
 
 
 class MetaVectorEnv:
@@ -152,6 +174,14 @@ class MetaVectorEnv:
             self._procs.append(proc)
         self.tasks = [""] * num_envs
         self.variations = np.zeros(num_envs, np.int64)
+        self.goals = np.zeros((num_envs, 3), np.float32)  # privileged: records only
+
+    def _recv_all(self) -> list:
+        replies = [pipe.recv() for pipe in self._pipes]
+        for reply in replies:
+            if isinstance(reply, WorkerError):
+                raise RuntimeError(f"an environment worker failed:\n{reply.traceback}")
+        return replies
 
     def _gather(self, replies) -> list:
         out = [None] * self.num_envs
@@ -163,34 +193,35 @@ class MetaVectorEnv:
     def reset(self) -> np.ndarray:
         for pipe in self._pipes:
             pipe.send(("reset", None))
-        items = self._gather([pipe.recv() for pipe in self._pipes])
-        self.tasks = [t for _, t, _ in items]
-        self.variations = np.array([v for _, _, v in items])
-        return np.stack([o for o, _, _ in items])
+        items = self._gather(self._recv_all())
+        self.tasks = [t for _, t, _, _ in items]
+        self.variations = np.array([v for _, _, v, _ in items])
+        self.goals = np.stack([g for _, _, _, g in items])
+        return np.stack([o for o, _, _, _ in items])
 
     def step(self, actions: np.ndarray) -> StepResult:
         actions = np.asarray(actions, np.float32)
         for pipe, indices in zip(self._pipes, self._slices, strict=True):
             pipe.send(("step", actions[indices]))
-        items = self._gather([pipe.recv() for pipe in self._pipes])
-        obs, reward, success, episode_end, meta_end, final, tasks, variations = zip(*items,
-                                                                                    strict=True)
+        items = self._gather(self._recv_all())
+        (obs, reward, success, episode_end, meta_end, final, tasks, variations,
+         goals) = zip(*items, strict=True)
         self.tasks, self.variations = list(tasks), np.array(variations)
+        self.goals = np.stack(goals)
         return StepResult(np.stack(obs), np.array(reward, np.float32), np.array(success),
                           np.array(episode_end), np.array(meta_end), np.stack(final),
-                          list(tasks), self.variations)
+                          list(tasks), self.variations, self.goals)
 
     def rng_states(self) -> list[dict]:
         """Each environment's random state, to resume its draws (between meta-episodes)."""
         for pipe in self._pipes:
             pipe.send(("get_rng", None))
-        return self._gather([pipe.recv() for pipe in self._pipes])
+        return self._gather(self._recv_all())
 
     def set_rng_states(self, states: list[dict]) -> None:
         for pipe, indices in zip(self._pipes, self._slices, strict=True):
             pipe.send(("set_rng", [states[i] for i in indices]))
-        for pipe in self._pipes:
-            pipe.recv()
+        self._recv_all()
 
     def close(self) -> None:
         for pipe in self._pipes:

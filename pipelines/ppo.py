@@ -11,7 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
+
+from craft_model.modeling_policy import ActorCritic, RunningNorm
 
 
 @dataclass
@@ -79,3 +81,56 @@ def ppo_losses(new_logprob: Tensor, old_logprob: Tensor, advantages: Tensor, new
         approx_kl = ((ratio - 1) - (new_logprob - old_logprob)).mean()
     return {"loss": loss, "policy_loss": policy_loss, "value_loss": value_loss,
             "entropy": entropy_bonus, "clip_fraction": clip_fraction, "approx_kl": approx_kl}
+
+
+class ReturnScaler(nn.Module):
+    """Rewards divided by the running std of the discounted return (gymnasium's
+    ``NormalizeReward``, per rollout): PPO's value targets stay O(1) whatever a task pays.
+
+    >>> scaler = ReturnScaler(gamma=0.99); scaled = scaler(rewards)  # (T, N), one meta-episode
+    """
+
+    def __init__(self, gamma: float) -> None:
+        super().__init__()
+        self.gamma = gamma
+        self.returns = RunningNorm(1)
+
+    @torch.no_grad()
+    def forward(self, rewards: Tensor) -> Tensor:
+        running = torch.zeros_like(rewards[0], dtype=torch.float64)
+        discounted = torch.empty_like(rewards, dtype=torch.float64)
+        for t in range(rewards.shape[0]):  # the return restarts with each meta-episode
+            running = self.gamma * running + rewards[t]
+            discounted[t] = running
+        self.returns.update(discounted.reshape(-1, 1))
+        return (rewards / torch.sqrt(self.returns.var + 1e-8)).to(rewards.dtype)
+
+
+def ppo_update(agent: ActorCritic, optimizer: torch.optim.Optimizer, config: PPOConfig,
+               states: Tensor, beliefs: Tensor | None, actions: Tensor, logprobs: Tensor,
+               advantages: Tensor, returns: Tensor, generator: torch.Generator | None = None
+               ) -> dict[str, float]:
+    """``update_epochs`` passes over the flattened rollout in ``num_minibatches`` minibatches.
+
+    Inputs are (M, ...) with M = T x N samples; ``beliefs`` are the (mu, sigma) the policy
+    acted on, detached: the PPO loss has no path into the belief model. Returns the means of
+    the loss terms over all minibatches.
+    """
+    samples = states.shape[0]
+    totals: dict[str, float] = {}
+    count = 0
+    for _ in range(config.update_epochs):
+        order = torch.randperm(samples, generator=generator, device="cpu").to(states.device)
+        for idx in order.chunk(config.num_minibatches):
+            belief = None if beliefs is None else beliefs[idx].detach()
+            new_logprob, entropy, value = agent.evaluate(states[idx], belief, actions[idx])
+            losses = ppo_losses(new_logprob, logprobs[idx], advantages[idx], value,
+                                returns[idx], entropy, config)
+            optimizer.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            nn.utils.clip_grad_norm_(agent.parameters(), config.max_grad_norm)
+            optimizer.step()
+            for k, v in losses.items():
+                totals[k] = totals.get(k, 0.0) + float(v.detach())
+            count += 1
+    return {k: v / count for k, v in totals.items()}

@@ -26,11 +26,12 @@ class FrameProgress:
             TextColumn("[bold]{task.description}"), BarColumn(),
             TextColumn("{task.completed:,.0f}/{task.total:,.0f} frames"),
             TextColumn("{task.fields[episodes]} episodes"),
-            TextColumn("{task.fields[rate]:,.0f} frames/s"),
+            TextColumn("{task.fields[rate]:,.0f} frames/s"), TextColumn("{task.fields[metrics]}"),
             TimeElapsedColumn(), TimeRemainingColumn(), disable=not enabled,
         )
         self._task = self._progress.add_task(description, total=total_frames,
-                                             completed=done_frames, episodes=0, rate=0.0)
+                                             completed=done_frames, episodes=0, rate=0.0,
+                                             metrics="")
 
     def __enter__(self) -> FrameProgress:
         self._progress.__enter__()
@@ -39,13 +40,16 @@ class FrameProgress:
     def __exit__(self, *exc) -> None:
         self._progress.__exit__(*exc)
 
-    def advance(self, frames: int) -> None:
+    def advance(self, frames: int, **metrics: float) -> None:
+        """``frames`` more done; ``metrics`` (e.g. success=0.4) are shown beside the rate."""
         self.frames += frames
         self.items += 1
         elapsed = time.perf_counter() - self._start
         rate = (self.frames - self._start_frames) / elapsed if elapsed > 0 else 0.0
+        shown = "  ".join(f"{k} {v:,.3g}" for k, v in metrics.items())
         self._progress.update(self._task, completed=self.frames,
-                              episodes=self.items * self.episodes_per_item, rate=rate)
+                              episodes=self.items * self.episodes_per_item, rate=rate,
+                              metrics=shown)
 
 
 class StepProgress:

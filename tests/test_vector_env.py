@@ -66,3 +66,16 @@ def test_draws_do_not_depend_on_the_worker_count(tasks):
             assert np.array_equal(np.asarray(x), np.asarray(y))
     other = run(tasks, workers=1, seed=1)
     assert not all(np.array_equal(a[0], b[0]) for a, b in zip(one, other, strict=True))
+
+
+def test_goals_are_reported_beside_the_goal_free_observation(tasks):
+    with MetaVectorEnv(tasks, num_envs=2, workers=1, episodes_per_meta=2, max_steps=3) as venv:
+        obs = venv.reset()
+        goals = [venv.goals.copy()]
+        for _ in range(6):
+            step = venv.step(np.zeros((2, 4)))
+            goals.append(step.goals.copy())
+    assert np.all(obs[:, 36:39] == 0)
+    goals = np.stack(goals)  # (steps, N, 3): the variation's goal, for records only
+    assert np.all(np.abs(goals).sum(-1) > 0)
+    assert np.allclose(goals, goals[:1])  # one variation per meta-episode

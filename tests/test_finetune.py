@@ -1,0 +1,265 @@
+"""``craft finetune`` on real MetaWorld environments, at a tiny scale."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+from conftest import REPO, invoke_craft, tiny_sizes
+from safetensors.torch import load_file
+
+from craft_data.benchmarks import load_benchmark
+from craft_data.vector_env import MetaVectorEnv
+from craft_model import build_belief, load_belief, save_belief
+from pipelines.finetune import (
+    FinetuneConfig,
+    build_agent,
+    config_from,
+    finetune,
+    ppo_step,
+    run_meta_episode,
+)
+from pipelines.ppo import PPOConfig, ReturnScaler
+
+CPU = torch.device("cpu")
+# 2 envs x 2 episodes x 12 steps = 48 frames per update
+TINY = dict(benchmark="reach-v3", num_envs=2, episodes_per_meta=2, max_steps=12, workers=1,
+            checkpoint_every=1, show_progress=False)
+
+
+def tiny_belief(model: str = "craft", state_dim: int = 39):
+    torch.manual_seed(0)
+    return build_belief(model, state_dim=state_dim, action_dim=4, **tiny_sizes(model)).eval()
+
+
+@pytest.fixture(scope="module")
+def reach_tasks():
+    return list(load_benchmark("reach-v3", "train", 5, 0))
+
+
+def test_belief_context_spans_the_meta_episode_and_is_cleared_after(reach_tasks):
+    belief, agent = tiny_belief(), None
+    agent = build_agent(belief)
+    with MetaVectorEnv(reach_tasks, num_envs=2, workers=1, episodes_per_meta=3,
+                       max_steps=8) as venv:
+        first = run_meta_episode(venv, agent, belief, CPU)
+        second = run_meta_episode(venv, agent, belief, CPU)
+    T = 24
+    resets = torch.zeros(2, T, dtype=torch.bool)
+    resets[:, ::8] = True
+    for rollout in (first, second):
+        states = torch.from_numpy(rollout.states).transpose(0, 1)  # (N, T, S)
+        rewards = torch.from_numpy(rollout.rewards).transpose(0, 1)
+        arrival = torch.nn.functional.pad(rewards[:, :-1], (1, 0)).masked_fill(resets, 0.0)
+        with torch.no_grad():
+            mu, std = belief.infer(states, arrival, resets)
+        stepped = torch.from_numpy(rollout.beliefs).transpose(0, 1)  # (N, T, 2L)
+        # one context over the whole meta-episode, its episode resets included ...
+        torch.testing.assert_close(stepped, torch.cat([mu, std], -1), atol=1e-5, rtol=1e-5)
+        # ... and a fresh one for the next meta-episode: the prior at its first state
+        assert torch.all(stepped[:, 0, :5] == 0) and torch.all(stepped[:, 0, 5:] == 1)
+    assert not np.allclose(first.beliefs[1:], 0)
+
+
+def test_no_ppo_gradient_reaches_the_belief(reach_tasks):
+    belief = tiny_belief()
+    agent = build_agent(belief)
+    with MetaVectorEnv(reach_tasks, num_envs=2, workers=1, episodes_per_meta=2,
+                       max_steps=6) as venv:
+        rollout = run_meta_episode(venv, agent, belief, CPU)
+    # even beliefs computed with gradients on (infer, not step) must not carry PPO's back
+    states = torch.from_numpy(rollout.states).transpose(0, 1)
+    resets = torch.zeros(2, 12, dtype=torch.bool)
+    resets[:, ::6] = True
+    mu, std = belief.infer(states, torch.zeros(2, 12), resets)
+    assert mu.requires_grad
+    beliefs = torch.cat([mu, std], -1).transpose(0, 1).reshape(24, -1)
+    before = {k: v.clone() for k, v in belief.state_dict().items()}
+    optimizer = torch.optim.Adam(agent.parameters(), lr=1e-3)
+    from pipelines.ppo import ppo_update
+
+    losses = ppo_update(agent, optimizer, PPOConfig(num_minibatches=2),
+                        torch.from_numpy(rollout.states).reshape(24, -1), beliefs,
+                        torch.from_numpy(rollout.actions).reshape(24, -1),
+                        torch.from_numpy(rollout.logprobs).reshape(-1), torch.randn(24),
+                        torch.randn(24))
+    assert np.isfinite(losses["loss"])
+    for name, p in belief.named_parameters():
+        assert p.grad is None or torch.all(p.grad == 0), name
+    for k, v in belief.state_dict().items():
+        assert torch.equal(v, before[k]), k
+    # the agent did learn
+    ppo_step(agent, optimizer, rollout, ReturnScaler(0.99), PPOConfig(num_minibatches=2), CPU,
+             torch.Generator().manual_seed(0))
+
+
+def test_frozen_belief_stays_bit_identical(tmp_path):
+    init = save_belief(tiny_belief(), tmp_path / "pretrained")
+    run = finetune(FinetuneConfig(out=tmp_path / "run", belief="craft", belief_init=str(init),
+                                  belief_mode="frozen", frames=96, **TINY))
+    original, after = load_file(str(init / "model.safetensors")), load_belief(run).state_dict()
+    assert set(original) == set(after)
+    for k in original:
+        assert torch.equal(original[k], after[k]), k
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in lines] == [1, 2] and lines[-1]["frames"] == 96
+    assert "elbo_loss" not in lines[-1] and lines[-1]["elbo_s"] < 1e-3
+
+
+def read_metrics(run):
+    return [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+LEARNED = ("return", "success", "final_return", "loss", "policy_loss", "value_loss",
+           "elbo_loss", "elbo_reward_mse", "task_success", "frames", "step")
+
+
+def test_tiny_run_writes_everything_and_a_killed_run_resumes_exactly(tmp_path):
+    """kill -9 at some moment after the first checkpoint, --resume: the same run."""
+    args = ["--belief", "craft", "--belief-mode", "scratch", "--frames", "144",
+            "--benchmark", "reach-v3", "--num-envs", "2", "--episodes-per-meta", "2",
+            "--max-steps", "12", "--workers", "1", "--checkpoint-every", "1", "--quiet",
+            "--elbo", "updates=2", "--elbo", "batch_size=2",
+            *[f"--model={k}={v}" for k, v in tiny_sizes("craft").items()]]
+    whole = tmp_path / "whole"
+    assert invoke_craft("finetune", "--out", whole, *args).exit_code == 0
+
+    killed = tmp_path / "killed"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "cli.main", "finetune", "--out", killed,
+                             *args], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not (killed / "checkpoints" / "last").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert (killed / "checkpoints" / "last").exists()
+    result = invoke_craft("finetune", "--out", killed, *args, "--resume")
+    assert result.exit_code == 0, result.output
+
+    a, b = read_metrics(whole), read_metrics(killed)
+    assert [r["step"] for r in b] == [1, 2, 3]
+    for ra, rb in zip(a, b, strict=True):
+        for k in LEARNED:
+            assert ra[k] == rb[k], (ra["step"], k)
+    wa, wb = (load_file(str(r / "checkpoints" / "last" / "policy.safetensors"))
+              for r in (whole, killed))
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    # the run's belief, its config, TensorBoard events, and the experience as LeRobot data
+    config = json.loads((whole / "config.json").read_text())
+    assert config["belief"] == "craft" and config["updates"] == 3
+    assert load_belief(killed).model_type == "craft"
+    assert list((killed / "tensorboard").iterdir())
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from craft_data.contexts import load_contexts
+    from craft_data.lerobot_io import VIDEO_BACKEND
+
+    for run in (whole, killed):
+        dataset = LeRobotDataset("local/experience", root=run / "experience",
+                                 video_backend=VIDEO_BACKEND)
+        assert dataset.meta.total_episodes == 3 * 2 * 2 and dataset.meta.total_frames == 144
+        assert "action" in dataset.meta.features
+    data = [load_contexts([r / "experience"], with_actions=True) for r in (whole, killed)]
+    assert data[0].num_contexts == 6 and set(data[0].context_lengths) == {24}
+    assert np.array_equal(data[0].states, data[1].states)
+    assert np.array_equal(data[0].actions, data[1].actions)
+    assert np.all(data[0].states[:, 36:39] == 0)
+    assert invoke_craft("info", killed / "experience").exit_code == 0
+
+
+def test_plain_ppo_and_evaluation(tmp_path):
+    run = finetune(FinetuneConfig(out=tmp_path / "none", belief="none", frames=48,
+                                  eval_every=1, experience=False, **TINY))
+    record = read_metrics(run)[0]
+    for key in ("frames", "sps", "return", "success", "final_success", "task_success",
+                "eval_train_success", "eval_test_success", "eval_test_return"):
+        assert key in record, key
+    assert record["task_success"].keys() == {"reach-v3"}
+    assert not (run / "experience").exists()
+    assert not (run / "checkpoints" / "last" / "model.safetensors").exists()
+
+
+def test_config_file_and_flags(tmp_path):
+    path = tmp_path / "ml10.toml"
+    path.write_text('[finetune]\nbelief = "gru"\nframes = 96\nnum_envs = 2\n'
+                    'episodes_per_meta = 2\nmax_steps = 12\n[finetune.ppo]\nclip = 0.2\n')
+    config = config_from({"out": tmp_path / "r", "frames": 192, "ppo": {"lr": 1e-4}}, path)
+    assert config.belief == "gru" and config.frames == 192 and config.num_envs == 2
+    assert config.ppo.clip == 0.2 and config.ppo.lr == 1e-4 and config.ppo.gamma == 0.99
+    shipped = config_from({"out": tmp_path / "p"}, REPO / "configs" / "paper_ml10.toml")
+    assert shipped.ppo == PPOConfig() and shipped.episodes_per_meta == 10
+    path.write_text("[finetune]\nframez = 3\n")
+    with pytest.raises(ValueError, match="unknown options"):
+        config_from({"out": tmp_path / "r"}, path)
+
+
+@pytest.mark.parametrize("case", ["wrong_model", "wrong_obs", "no_init", "few_frames",
+                                  "scratch_with_init"])
+def test_bad_input_fails_before_any_environment(tmp_path, case):
+    good = save_belief(tiny_belief("gru"), tmp_path / "gru")
+    small = save_belief(tiny_belief("craft", state_dim=10), tmp_path / "small")
+    args = {
+        "wrong_model": ["--belief", "craft", "--belief-init", good, "--belief-mode", "frozen"],
+        "wrong_obs": ["--belief", "craft", "--belief-init", small, "--belief-mode", "frozen"],
+        "no_init": ["--belief", "craft", "--belief-mode", "finetune"],
+        "few_frames": ["--belief", "none", "--frames", "100"],
+        "scratch_with_init": ["--belief", "gru", "--belief-init", good],
+    }[case]
+    expected = {"wrong_model": "'gru' belief model, expected 'craft'", "wrong_obs": "10-d",
+                "no_init": "needs pretrained weights", "few_frames": "less than one update",
+                "scratch_with_init": "random weights"}[case]
+    start = time.perf_counter()
+    result = invoke_craft("finetune", "--out", tmp_path / "run", *args, "--quiet")
+    assert result.exit_code == 2
+    assert expected in result.output and "Traceback" not in result.output
+    assert result.output.startswith("error: ") and result.output.count("\n") == 1
+    assert not (tmp_path / "run").exists()
+    assert time.perf_counter() - start < 5  # no environment process was started
+
+
+def test_return_scaler_by_hand():
+    scaler = ReturnScaler(gamma=0.5)
+    rewards = torch.tensor([[1.0], [1.0], [1.0]])
+    scaled = scaler(rewards)
+    returns = np.array([1.0, 1.5, 1.75])  # G_t = 0.5 G_{t-1} + r_t
+    std = np.sqrt(returns.var() * 3 / (3 + 1e-8))
+    assert scaled[:, 0].tolist() == pytest.approx((1 / std,) * 3, rel=1e-5)
+
+
+def test_experience_rolls_back_to_what_the_checkpoint_saw(tmp_path):
+    """A kill between the experience commit and the checkpoint: resume drops the extra data."""
+    from pipelines.finetune import Experience, Rollout
+
+    config = FinetuneConfig(out=tmp_path / "run", belief="none", frames=48, **TINY)
+    T, N = 24, 2
+    rng = np.random.default_rng(0)
+    rollout = Rollout(
+        states=rng.normal(size=(T, N, 39)).astype(np.float32),
+        goals=np.ones((T, N, 3), np.float32), beliefs=None,
+        actions=rng.normal(size=(T, N, 4)).astype(np.float32),
+        logprobs=np.zeros((T, N), np.float32), values=np.zeros((T, N), np.float32),
+        rewards=rng.random((T, N)).astype(np.float32), success=np.zeros((T, N), bool),
+        episode_end=np.zeros((T, N), bool), bootstrap_value=np.zeros(N, np.float32),
+        tasks=["reach-v3"] * N, variations=np.arange(N))
+    experience = Experience.open(config.out, config, 0)
+    experience.append(rollout, 2)
+    assert experience.commit(final=False) == 2  # checkpoint 1 records 2
+    experience.append(rollout, 2)
+    assert experience.commit(final=False) == 4  # ... killed before checkpoint 2
+    resumed = Experience.open(config.out, config, 2)
+    assert resumed.store.written == 2
+    resumed.append(rollout, 2)
+    assert resumed.commit(final=True) == 4
+    from craft_data.contexts import load_contexts
+
+    data = load_contexts([config.out / "experience"])
+    assert data.num_contexts == 4 and np.allclose(data.states[:24], rollout.states[:, 0])
