@@ -1,0 +1,152 @@
+"""Frames/s of ``craft finetune`` against stable-baselines3's PPO on the same vector env.
+
+    python bench/finetune_throughput.py [--num-envs 4] [--episodes-per-meta 10] [--updates 2]
+
+Times, in one run and for the same environments (ML-10's training tasks, meta-episodes of
+n_H x 500 steps, 2 environment processes):
+
+  none         ``craft finetune --belief none`` (plain PPO, obs and return normalisation)
+  craft        ``--belief craft --belief-mode frozen`` (the paper's sizes; the cost of a belief
+               does not depend on its weights, so a freshly built one stands in)
+  none+exp     ``--belief none`` writing RUN/experience/ as well (what the dataset costs)
+  sb3          stable-baselines3's PPO (the same PPO settings and network, VecNormalize for the
+               same normalisation, the same truncation bootstrapping) on an adapter of the same
+               MetaVectorEnv; with torch's default threads and with 1 thread, the faster kept
+
+Ours are timed by their per-update seconds (rollout, PPO, I/O: the steady state, without the
+environment processes' start); SB3 by the wall time of ``learn`` on an already started env.
+Goals: none >= 1.2 x sb3; craft >= 0.75 x none. Needs ``pip install -e .[bench]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def ours(out: Path, belief: str, args, experience: bool = False) -> float:
+    from craft_model import build_belief, save_belief
+    from pipelines.finetune import FinetuneConfig, finetune
+
+    init, mode = None, "scratch"
+    if belief != "none":
+        init = str(save_belief(build_belief(belief, state_dim=39, action_dim=4),
+                               out.with_name(out.name + "-init")))
+        mode = "frozen"
+    steps = args.num_envs * args.episodes_per_meta * 500
+    run = finetune(FinetuneConfig(
+        out=out, belief=belief, belief_init=init, belief_mode=mode, benchmark="ML10",
+        frames=args.updates * steps, num_envs=args.num_envs,
+        episodes_per_meta=args.episodes_per_meta, workers=2, experience=experience,
+        checkpoint_every=args.updates, show_progress=False))
+    records = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    seconds = sum(r["rollout_s"] + r["elbo_s"] + r["ppo_s"] + r["io_s"] for r in records)
+    return records[-1]["frames"] / seconds
+
+
+def sb3(args, threads: int | None) -> float:
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecEnv, VecNormalize
+
+    from craft_data.benchmarks import load_benchmark
+    from craft_data.vector_env import MetaVectorEnv
+
+    class MetaVecEnvAdapter(VecEnv):
+        """SB3's VecEnv over MetaVectorEnv: done only at a meta-episode's end, a truncation
+        (``TimeLimit.truncated`` + ``terminal_observation``: SB3 bootstraps it as we do)."""
+
+        def __init__(self, venv: MetaVectorEnv) -> None:
+            self.venv = venv
+            super().__init__(venv.num_envs,
+                             gym.spaces.Box(-np.inf, np.inf, (39,), np.float32),
+                             gym.spaces.Box(-1.0, 1.0, (4,), np.float32))
+
+        def reset(self):
+            return self.venv.reset()
+
+        def step_async(self, actions) -> None:
+            self._actions = actions
+
+        def step_wait(self):
+            step = self.venv.step(self._actions)
+            infos = [{} for _ in range(self.num_envs)]
+            obs = step.obs
+            if step.meta_end.any():
+                for i in np.flatnonzero(step.meta_end):
+                    infos[i] = {"terminal_observation": step.final_obs[i],
+                                "TimeLimit.truncated": True}
+                obs = self.venv.reset()  # lockstep: all end together
+            return obs, step.reward, step.meta_end.copy(), infos
+
+        def close(self) -> None:
+            self.venv.close()
+
+        def get_attr(self, name, indices=None):
+            return [None] * self.num_envs
+
+        def set_attr(self, name, value, indices=None) -> None:
+            pass
+
+        def env_method(self, name, *a, indices=None, **kw):
+            return [None] * self.num_envs
+
+        def env_is_wrapped(self, wrapper_class, indices=None):
+            return [False] * self.num_envs
+
+    tasks = list(load_benchmark("ML10", "train", 50, 0))
+    T = args.episodes_per_meta * 500
+    before = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(threads)
+    venv = MetaVecEnvAdapter(MetaVectorEnv(tasks, args.num_envs, 2, args.episodes_per_meta,
+                                           500, seed=0))
+    env = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=0.99)
+    model = PPO("MlpPolicy", env, learning_rate=7e-4, n_steps=T,
+                batch_size=args.num_envs * T // 10, n_epochs=2, gamma=0.99, gae_lambda=0.9,
+                clip_range=0.1, ent_coef=1e-3, vf_coef=0.5, max_grad_norm=0.5,
+                policy_kwargs=dict(net_arch=[256, 256], activation_fn=torch.nn.Tanh),
+                device="cpu", seed=0, verbose=0)
+    frames = args.updates * args.num_envs * T
+    start = time.perf_counter()
+    model.learn(total_timesteps=frames)
+    seconds = time.perf_counter() - start
+    env.close()
+    torch.set_num_threads(before)
+    return frames / seconds
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--num-envs", type=int, default=4)
+    parser.add_argument("--episodes-per-meta", type=int, default=10)
+    parser.add_argument("--updates", type=int, default=2)
+    args = parser.parse_args()
+    frames = args.updates * args.num_envs * args.episodes_per_meta * 500
+    print(f"{args.num_envs} envs x {args.episodes_per_meta} episodes x 500 steps, "
+          f"{args.updates} updates = {frames:,} frames per system; 2 env processes")
+    with tempfile.TemporaryDirectory() as tmp:
+        rate = {
+            "none": ours(Path(tmp) / "none", "none", args),
+            "craft": ours(Path(tmp) / "craft", "craft", args),
+            "none+exp": ours(Path(tmp) / "none-exp", "none", args, experience=True),
+        }
+    sb3_default, sb3_one = sb3(args, None), sb3(args, 1)
+    rate["sb3"] = max(sb3_default, sb3_one)
+    for name, value in rate.items():
+        print(f"{name:<10} {value:8,.0f} frames/s")
+    print(f"(sb3 with torch's default {torch.get_num_threads()} threads {sb3_default:,.0f}, "
+          f"with 1 thread {sb3_one:,.0f} frames/s)")
+    print(f"none / sb3      {rate['none'] / rate['sb3']:.2f}  (goal >= 1.2)")
+    print(f"craft / none    {rate['craft'] / rate['none']:.2f}  (goal >= 0.75)")
+    print(f"none+exp / none {rate['none+exp'] / rate['none']:.2f}  (the experience dataset)")
+
+
+if __name__ == "__main__":
+    main()
