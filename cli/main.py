@@ -219,6 +219,8 @@ def finetune(
     device: Annotated[str, typer.Option(help="auto, cpu or cuda[:N].")] = "auto",
     eval_every: Annotated[int, typer.Option(
         help="Updates between evaluations on train and test tasks (0: none).")] = 0,
+    eval_variations: Annotated[int, typer.Option(
+        help="Variations of each train and test task per evaluation.")] = 2,
     checkpoint_every: Annotated[int, typer.Option(help="Updates between checkpoints.")] = 5,
     experience: Annotated[bool, typer.Option(
         "--experience/--no-experience", help="Write RUN/experience/ (LeRobot data).")] = True,
@@ -248,6 +250,7 @@ def finetune(
                   benchmark=benchmark, variations=variations, frames=frames, num_envs=num_envs,
                   episodes_per_meta=episodes_per_meta, max_steps=max_steps, workers=workers,
                   seed=seed, device=device, eval_every=eval_every,
+                  eval_variations=eval_variations,
                   checkpoint_every=checkpoint_every, experience=experience,
                   normalize_rewards=normalize_rewards,
                   ppo=parse_overrides(ppo or [], "--ppo"),
@@ -259,8 +262,116 @@ def finetune(
                  ParameterSource.COMMANDLINE, ParameterSource.ENVIRONMENT)}
     settings = run_or_fail(lambda: config_from(given, config))
     settings.show_progress = not quiet
-    run = run_or_fail(lambda: run_finetune(settings))
+    try:
+        run = run_or_fail(lambda: run_finetune(settings))
+    except KeyboardInterrupt:
+        typer.echo(f"interrupted; continue with the same command and --resume "
+                   f"(from {settings.out}/checkpoints/last)", err=True)
+        raise typer.Exit(130) from None
     typer.echo(f"run in {run}: checkpoints/last, metrics.jsonl, experience/")
+
+
+@app.command()
+def plot(
+    runs: Annotated[list[Path], typer.Argument(
+        help="Run directories (finetune runs; pretraining runs with --dataset).")],
+    out: Annotated[Path, typer.Option(help="Directory for the PNG files.")],
+    dataset: Annotated[str | None, typer.Option(
+        help="Read the beliefs along this LeRobot dataset instead of rolling out the policy."
+    )] = None,
+    variations: Annotated[int, typer.Option(
+        help="Meta-episodes (variations) per task for the belief figures.")] = 2,
+    episodes_per_meta: Annotated[int | None, typer.Option(
+        help="Rollouts: n_H (default: the run's).")] = None,
+    max_steps: Annotated[int | None, typer.Option(
+        help="Rollouts: steps per episode (default: the run's).")] = None,
+    workers: Annotated[int, typer.Option(help="Rollouts: environment processes.")] = 2,
+    seed: Annotated[int, typer.Option(help="Seeds the rollouts and the UMAP layout.")] = 0,
+) -> None:
+    """The paper's figures as PNG files: learning curves of several runs on shared axes, and
+    the belief's pairwise, UMAP and heatmap figures."""
+    from pipelines.plots import PlotConfig, make_plots
+
+    config = run_or_fail(lambda: PlotConfig(
+        runs=runs, out=out, dataset=dataset, variations=variations,
+        episodes_per_meta=episodes_per_meta, max_steps=max_steps, workers=workers, seed=seed))
+    paths = run_or_fail(lambda: make_plots(config))
+    typer.echo(f"wrote {len(paths)} figures to {out}:")
+    for path in paths:
+        typer.echo(f"  {path.name}")
+
+
+@app.command()
+def compare(
+    runs: Annotated[list[Path], typer.Argument(
+        help="Run directories, report directories or report.json files.")],
+    out: Annotated[Path, typer.Option(help="Markdown file to write the table to.")],
+    last: Annotated[int, typer.Option(
+        help="Without a report: average the last N evaluations (or updates).")] = 5,
+) -> None:
+    """One markdown table of several runs: mean and std over runs that differ only in seed."""
+    from pipelines.compare import compare_runs
+
+    table = run_or_fail(lambda: compare_runs(runs, out, last=last))
+    typer.echo(table, nl=False)
+    typer.echo(f"(written to {out})")
+
+
+@app.command()
+def evaluate(
+    run: Annotated[Path | None, typer.Argument(
+        help="A craft finetune run directory (left out with --agent scripted|random).")] = None,
+    out: Annotated[Path | None, typer.Option(help="REPORT_DIR, new or empty.")] = None,
+    benchmark: Annotated[str | None, typer.Option(
+        help="ML10, ML45, MT50, task names joined by ','; default: the run's (else ML10).")] =
+        None,
+    split: Annotated[str, typer.Option(help="train, test or all.")] = "all",
+    variations: Annotated[int, typer.Option(help="First N variations per task.")] = 50,
+    episodes_per_meta: Annotated[int | None, typer.Option(
+        help="n_H: episodes per meta-episode; default: the run's (else 10).")] = None,
+    max_steps: Annotated[int | None, typer.Option(
+        help="H: steps per episode; default: the run's (else 500).")] = None,
+    benchmark_seed: Annotated[int | None, typer.Option(
+        help="Seed of the benchmark's variations; default: the run's (else 0).")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the resets and of the random agent.")] = 0,
+    agent: Annotated[str, typer.Option(
+        help="policy (RUN's), scripted (sees the hidden goal) or random.")] = "policy",
+    official: Annotated[bool, typer.Option(
+        help="Also run metaworld.evaluation.metalearning_evaluation on the test split.")] =
+        False,
+    official_scale: Annotated[list[str] | None, typer.Option(
+        help="metalearning_evaluation setting KEY=VALUE (repeatable), e.g. num_evals=2.")] =
+        None,
+    num_envs: Annotated[int, typer.Option(help="Meta-episodes played at once.")] = 10,
+    workers: Annotated[int, typer.Option(help="Environment processes (0: one per core).")] = 0,
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda[:N].")] = "auto",
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+) -> None:
+    """Score a run (or a reference agent) per task and split: the paper's return and success
+    tables, in REPORT_DIR/report.json and report.md."""
+    from pipelines.evaluate import EvaluateConfig
+    from pipelines.evaluate import evaluate as run_evaluate
+
+    if out is None:
+        fail("evaluate needs --out REPORT_DIR")
+    agent_name = agent
+    config = run_or_fail(lambda: EvaluateConfig(
+        out=out, run=run, agent=agent_name, benchmark=benchmark, split=split,
+        variations=variations, episodes_per_meta=episodes_per_meta, max_steps=max_steps,
+        benchmark_seed=benchmark_seed, seed=seed, num_envs=num_envs, workers=workers,
+        device=device, official=official,
+        official_scale=parse_overrides(official_scale or [], "--official-scale"),
+        show_progress=not quiet))
+    report = run_or_fail(lambda: run_evaluate(config))
+    for split_name in ("train", "test", "total"):
+        if split_name in report:
+            row = report[split_name]
+            typer.echo(f"{split_name:<5}  success {row['success']:.3f}  "
+                       f"return {row['return']:.1f}  ({row['tasks']} tasks)")
+    if "official" in report:
+        typer.echo(f"official  success {report['official']['success']:.3f}  "
+                   f"return {report['official']['return']:.1f}")
+    typer.echo(f"report in {out}: report.md, report.json, meta_episodes.jsonl")
 
 
 def main() -> None:

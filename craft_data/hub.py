@@ -79,7 +79,9 @@ def resolve_model(name: str | Path) -> Path:
     if not REPO_ID.match(name):
         raise ValueError(f"{name} is neither a path nor a hub model id (owner/name)")
     try:
-        return Path(snapshot_download(name, repo_type="model", allow_patterns=MODEL_FILES))
+        # the cache directory read at each call (huggingface_hub reads it once, at import)
+        return Path(snapshot_download(name, repo_type="model", allow_patterns=MODEL_FILES,
+                                      cache_dir=os.getenv("HF_HUB_CACHE")))
     except Exception as e:  # noqa: BLE001 - the hub's many error types, reported in one line
         raise ValueError(f"cannot open belief model {name}: not a local path, and the hub gave "
                          f"{e.__class__.__name__}: {str(e).splitlines()[0] if str(e) else ''} "

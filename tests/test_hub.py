@@ -43,3 +43,32 @@ def test_unknown_repo_offline_is_a_clear_error(tmp_path, monkeypatch):
         resolve_dataset("nobody/nothing")
     with pytest.raises(ValueError, match="neither a directory nor a hub repo id"):
         resolve_dataset("no such dir")
+
+
+def test_belief_model_id_loads_offline_from_the_hub_cache(tmp_path, monkeypatch):
+    from conftest import tiny_sizes
+
+    from craft_data.hub import resolve_model
+    from craft_model import build_belief, save_belief
+    from pipelines.finetune import FinetuneConfig, prepare_belief
+
+    saved = save_belief(build_belief("craft", state_dim=39, action_dim=4,
+                                     **tiny_sizes("craft")), tmp_path / "belief")
+    repo = tmp_path / "hub" / "models--someone--craft-reach"
+    snapshot = repo / "snapshots" / ("b" * 40)
+    shutil.copytree(saved, snapshot)
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text("b" * 40)
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hub"))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    assert resolve_model("someone/craft-reach") == snapshot
+    config = FinetuneConfig(out=tmp_path / "run", belief="craft",
+                            belief_init="someone/craft-reach", belief_mode="frozen",
+                            benchmark="reach-v3", num_envs=1, episodes_per_meta=1,
+                            max_steps=10, frames=10)
+    import torch
+
+    belief = prepare_belief(config, torch.device("cpu"))
+    assert belief.config.d_model == tiny_sizes("craft")["d_model"]
+    with pytest.raises(ValueError, match="cannot open belief model nobody/nothing"):
+        resolve_model("nobody/nothing")
