@@ -14,6 +14,7 @@ starts the next one with ``reset()``, so that the random state saved between met
 
     venv = MetaVectorEnv(tasks, num_envs=10, workers=2, episodes_per_meta=10)
     obs = venv.reset()                       # (N, 39): new meta-episodes
+    obs = venv.reset([Assignment(0, 3, seed=1), ...])   # or: chosen variations (evaluation)
     step = venv.step(actions)                # StepResult: next obs, reward, ends, success
     venv.close()
 """
@@ -31,6 +32,18 @@ from craft_data.benchmarks import TaskVariations
 from craft_data.rollout import GOAL_SLICE
 
 SEED_STREAM = 7  # keeps the environments' draws apart from the collection's
+
+
+@dataclass(frozen=True)
+class Assignment:
+    """A meta-episode chosen by the caller rather than drawn: ``tasks[task_index]``'s
+    variation ``variation_index`` (its position in ``TaskVariations.variations``). With a
+    ``seed``, the episodes' resets are drawn from it alone, so the meta-episode does not depend
+    on which environment runs it; without, from the environment's own stream."""
+
+    task_index: int
+    variation_index: int
+    seed: int | None = None
 
 
 @dataclass
@@ -61,6 +74,7 @@ class MetaEpisodeEnv:
         self._envs: dict[str, object] = {}
         self.rng = np.random.default_rng(np.random.SeedSequence(seed,
                                                                 spawn_key=(SEED_STREAM, index)))
+        self.episode_rng = self.rng  # the resets' draws: the own stream, or an Assignment's
         self.env = None
         self.task = self.variation = None
         self.goal = np.zeros(3, np.float32)
@@ -72,14 +86,21 @@ class MetaEpisodeEnv:
 
     def _episode_reset(self) -> np.ndarray:
         self.t = 0
-        obs, _ = self.env.reset(seed=int(self.rng.integers(2**31)))
+        obs, _ = self.env.reset(seed=int(self.episode_rng.integers(2**31)))
         self.goal = np.asarray(self.env._get_pos_goal(), np.float32)
         return self._observe(obs)
 
-    def reset(self) -> np.ndarray:
-        """Start a meta-episode on a newly drawn task variation."""
-        task = self.tasks[self.rng.integers(len(self.tasks))]
-        self.variation = int(self.rng.integers(len(task.variations)))
+    def reset(self, assignment: Assignment | None = None) -> np.ndarray:
+        """Start a meta-episode on a newly drawn task variation, or on ``assignment``'s."""
+        if assignment is None:
+            task = self.tasks[self.rng.integers(len(self.tasks))]
+            self.variation = int(self.rng.integers(len(task.variations)))
+            self.episode_rng = self.rng
+        else:
+            task = self.tasks[assignment.task_index]
+            self.variation = assignment.variation_index
+            self.episode_rng = (self.rng if assignment.seed is None
+                                else np.random.default_rng(assignment.seed))
         self.task = task.name
         if task.name not in self._envs:
             self._envs[task.name] = self._classes[task.name]()
@@ -135,7 +156,9 @@ def _worker(pipe, tasks, indices, episodes_per_meta, max_steps, seed) -> None:
 def _serve(pipe, envs: list[MetaEpisodeEnv], command: str, payload) -> bool:
     """Answer one command; False: stop."""
     if command == "reset":
-        pipe.send([(e.reset(), e.task, e.variation, e.goal) for e in envs])
+        assignments = payload or [None] * len(envs)
+        pipe.send([(e.reset(a), e.task, e.variation, e.goal)
+                   for e, a in zip(envs, assignments, strict=True)])
     elif command == "step":
         pipe.send([e.step(a) for e, a in zip(envs, payload, strict=True)])
     elif command == "get_rng":
@@ -175,6 +198,7 @@ class MetaVectorEnv:
         self.tasks = [""] * num_envs
         self.variations = np.zeros(num_envs, np.int64)
         self.goals = np.zeros((num_envs, 3), np.float32)  # privileged: records only
+        self._task_sizes = [len(t.variations) for t in tasks]
 
     def _recv_all(self) -> list:
         replies = [pipe.recv() for pipe in self._pipes]
@@ -190,14 +214,28 @@ class MetaVectorEnv:
                 out[i] = item
         return out
 
-    def reset(self) -> np.ndarray:
-        for pipe in self._pipes:
-            pipe.send(("reset", None))
+    def reset(self, assignments: list[Assignment] | None = None) -> np.ndarray:
+        """New meta-episodes: drawn at random, or one ``Assignment`` per environment."""
+        if assignments is not None:
+            self._check(assignments)
+        for pipe, indices in zip(self._pipes, self._slices, strict=True):
+            pipe.send(("reset", None if assignments is None
+                       else [assignments[i] for i in indices]))
         items = self._gather(self._recv_all())
         self.tasks = [t for _, t, _, _ in items]
         self.variations = np.array([v for _, _, v, _ in items])
         self.goals = np.stack([g for _, _, _, g in items])
         return np.stack([o for o, _, _, _ in items])
+
+    def _check(self, assignments: list[Assignment]) -> None:
+        if len(assignments) != self.num_envs:
+            raise ValueError(f"reset needs one assignment per environment ({self.num_envs}), "
+                             f"got {len(assignments)}")
+        for a in assignments:
+            if not (0 <= a.task_index < len(self._task_sizes)
+                    and 0 <= a.variation_index < self._task_sizes[a.task_index]):
+                raise ValueError(f"{a} is outside the {len(self._task_sizes)} tasks and their "
+                                 "variations")
 
     def step(self, actions: np.ndarray) -> StepResult:
         actions = np.asarray(actions, np.float32)
