@@ -31,7 +31,12 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from craft_data.benchmarks import TaskVariations, load_benchmark, validate_benchmark
+from craft_data.benchmarks import (
+    VARIATIONS_PER_TASK,
+    TaskVariations,
+    load_benchmark,
+    validate_benchmark,
+)
 from craft_data.collection_store import CollectionStore, collection_status
 from craft_data.contexts import ContextData, load_contexts, sample_windows
 from craft_data.hub import resolve_model
@@ -91,6 +96,7 @@ class FinetuneConfig:
     seed: int = 0  # environments, policy sampling, minibatches, ELBO draws
     device: str = "auto"
     eval_every: int = 0  # updates between evaluations on train and test tasks; 0: none
+    eval_variations: int = 2  # evaluated variations of each train and test task
     checkpoint_every: int = 5  # updates between checkpoints (and at the end)
     experience: bool = True  # write RUN/experience/, a LeRobot dataset of every meta-episode
     normalize_rewards: bool = True  # divide rewards by the running std of the return
@@ -128,6 +134,9 @@ class FinetuneConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1, "
                                  f"got {getattr(self, name)}")
+        if not 1 <= self.eval_variations <= VARIATIONS_PER_TASK:
+            raise ValueError(f"--eval-variations must be in 1..{VARIATIONS_PER_TASK}, "
+                             f"got {self.eval_variations}")
         for name in ("workers", "eval_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 0, "
@@ -614,12 +623,34 @@ def training_tasks(config: FinetuneConfig, split: str = "train") -> list[TaskVar
                                config.benchmark_seed))
 
 
-def evaluate_agent(venv: MetaVectorEnv, agent: ActorCritic, belief: BeliefModel | None,
-                   device: torch.device) -> dict:
-    """One meta-episode per environment with the mean action, nothing learned."""
-    with torch_threads(1):
-        return episode_stats(run_meta_episode(venv, agent, belief, device, deterministic=True),
-                             venv.episodes_per_meta)
+def evaluation_tasks(config: FinetuneConfig) -> list[TaskVariations]:
+    """The first ``eval_variations`` variations of every train and test task (MT50: train)."""
+    tasks = list(load_benchmark(config.benchmark, "train",
+                                min(config.eval_variations, config.variations),
+                                config.benchmark_seed))
+    if config.benchmark != "MT50":
+        tasks += load_benchmark(config.benchmark, "test", config.eval_variations,
+                                config.benchmark_seed)
+    return tasks
+
+
+def evaluate_agent(config: FinetuneConfig, eval_envs: dict[str, MetaVectorEnv],
+                   agent: ActorCritic, belief: BeliefModel | None, device: torch.device) -> dict:
+    """``craft evaluate``'s evaluation on :func:`evaluation_tasks`: one meta-episode per
+    variation, mean action, nothing learned; the same variations and resets every time, so that
+    the curves compare checkpoints, not draws. Keys ``eval_{train,test}_{metric}``."""
+    from pipelines.evaluate import evaluate_policy  # pipelines.evaluate builds on this module
+
+    tasks = evaluation_tasks(config)
+    if "all" not in eval_envs:
+        meta_episodes = sum(len(t.variations) for t in tasks)
+        eval_envs["all"] = MetaVectorEnv(tasks, min(config.num_envs, meta_episodes),
+                                         config.env_workers, config.episodes_per_meta,
+                                         config.max_steps, config.seed + 10_000)
+    summary = evaluate_policy(eval_envs["all"], tasks, agent, belief, device,
+                              config.eval_variations, config.seed + 10_000)
+    return {f"eval_{split}_{k}": v for split, stats in summary.items()
+            for k, v in stats.items() if k != "tasks"}
 
 
 def finetune(config: FinetuneConfig) -> Path:
@@ -727,14 +758,7 @@ def _train(config: FinetuneConfig, run: Path, learner: Learner, venv: MetaVector
             io_s = time.perf_counter() - tick
 
             if config.eval_every and (update % config.eval_every == 0 or final):
-                for split in ("train",) if config.benchmark == "MT50" else ("train", "test"):
-                    env = eval_envs.get(split)
-                    if env is None:
-                        env = eval_envs[split] = MetaVectorEnv(
-                            training_tasks(config, split), config.num_envs, config.env_workers,
-                            config.episodes_per_meta, config.max_steps, config.seed + 10_000)
-                    result = evaluate_agent(env, agent, belief, device)
-                    record.update({f"eval_{split}_{k}": v for k, v in result.items()})
+                record.update(evaluate_agent(config, eval_envs, agent, belief, device))
 
             seconds = rollout_s + elbo_s + ppo_s + io_s
             record.update({k: v for k, v in stats.items()})
