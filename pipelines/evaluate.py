@@ -39,7 +39,6 @@ from typing import Protocol
 
 import numpy as np
 import torch
-from safetensors.torch import load_file
 
 from craft_data.benchmarks import (
     MULTI_TASK_BENCHMARKS,
@@ -50,10 +49,15 @@ from craft_data.benchmarks import (
 )
 from craft_data.rollout import ACTION_DIM, GOAL_SLICE, STATE_DIM
 from craft_data.vector_env import Assignment, MetaVectorEnv
-from craft_model import BeliefModel, load_belief
-from craft_model.configuration_policy import PolicyConfig
+from craft_model import BeliefModel
 from craft_model.modeling_policy import ActorCritic
-from pipelines.finetune import POLICY_CONFIG, POLICY_WEIGHTS, TRAINER_STATE, torch_threads
+from pipelines.finetune import (
+    POLICY_CONFIG,
+    POLICY_WEIGHTS,
+    TRAINER_STATE,
+    load_policy,
+    torch_threads,
+)
 from pipelines.pretrain import resolve_device
 from pipelines.progress import FrameProgress
 from pipelines.run_dir import last_checkpoint, write_json
@@ -254,19 +258,6 @@ def check_context(run: Path, tokens: int, what: str) -> None:
         if tokens > limit:
             raise ValueError(f"{what} is {tokens} tokens, more than {run}'s belief reads "
                              f"(max_context_len {limit})")
-
-
-def load_policy(run: Path, device: torch.device) -> tuple[ActorCritic, BeliefModel | None]:
-    """The run's last policy (with its running normalisation) and belief, frozen."""
-    checkpoint = last_checkpoint(run)
-    config = PolicyConfig(**json.loads((checkpoint / POLICY_CONFIG).read_text()))
-    agent = ActorCritic(config)
-    agent.load_state_dict(load_file(str(checkpoint / POLICY_WEIGHTS)))
-    belief = load_belief(checkpoint, device=device) if config.belief_dim else None
-    if belief is not None and belief.config.latent_dim != config.belief_dim:
-        raise ValueError(f"{run}: the policy takes a {config.belief_dim}-d belief, the belief "
-                         f"gives {belief.config.latent_dim}")
-    return agent.to(device).eval(), belief
 
 
 # -- agents -------------------------------------------------------------------------------------

@@ -607,6 +607,19 @@ def restore_checkpoint(run: Path, learner: Learner, venv: MetaVectorEnv,
     learner.experience_meta_episodes = int(state["experience_meta_episodes"])
 
 
+def load_policy(run: Path, device: torch.device) -> tuple[ActorCritic, BeliefModel | None]:
+    """The run's last policy (with its running normalisation) and belief, frozen."""
+    checkpoint = last_checkpoint(run)
+    config = PolicyConfig(**json.loads((checkpoint / POLICY_CONFIG).read_text()))
+    agent = ActorCritic(config)
+    agent.load_state_dict(load_file(str(checkpoint / POLICY_WEIGHTS)))
+    belief = load_belief(checkpoint, device=device) if config.belief_dim else None
+    if belief is not None and belief.config.latent_dim != config.belief_dim:
+        raise ValueError(f"{run}: the policy takes a {config.belief_dim}-d belief, the belief "
+                         f"gives {belief.config.latent_dim}")
+    return agent.to(device).eval(), belief
+
+
 def check_resumable(run: Path, config: FinetuneConfig) -> None:
     if last_checkpoint(run) is None:
         raise ValueError(f"{run} has no checkpoint to resume from")

@@ -301,34 +301,18 @@ def _dataset_splits(dataset: str) -> dict[str, str]:
     return tasks if isinstance(tasks, dict) else {}
 
 
-def load_agent(run: Path):
-    """The PPO agent of a finetune run's last checkpoint, in eval mode."""
-    from safetensors.torch import load_file
-
-    from craft_model.configuration_policy import PolicyConfig
-    from craft_model.modeling_policy import ActorCritic
-    from pipelines.finetune import POLICY_CONFIG, POLICY_WEIGHTS
-    from pipelines.run_dir import last_checkpoint
-
-    checkpoint = last_checkpoint(run)
-    agent = ActorCritic(PolicyConfig(**json.loads((checkpoint / POLICY_CONFIG).read_text())))
-    agent.load_state_dict(load_file(str(checkpoint / POLICY_WEIGHTS)))
-    return agent.eval()
-
-
 def rollout_latents(record: RunRecord, config: PlotConfig) -> Latents:
     """Roll out the run's frozen policy and belief (mean action): ``config.variations``
     meta-episodes of each task of the run's benchmark, train and test split."""
     from craft_data.benchmarks import load_benchmark
     from craft_data.vector_env import MetaVectorEnv
-    from craft_model import load_belief
-    from pipelines.finetune import run_meta_episode, torch_threads
+    from pipelines.finetune import load_policy, run_meta_episode, torch_threads
 
     cfg = record.config
     benchmark = cfg.get("benchmark", "ML10")
     n_h = config.episodes_per_meta or cfg.get("episodes_per_meta", 10)
     horizon = config.max_steps or cfg.get("max_steps", 500)
-    belief, agent = load_belief(record.path), load_agent(record.path)
+    agent, belief = load_policy(record.path, torch.device("cpu"))
     latent_dim = belief.config.latent_dim
     splits = ("train",) if benchmark == "MT50" else ("train", "test")
     tasks_of = {split: load_benchmark(benchmark, split, config.variations,
