@@ -51,9 +51,11 @@ from pipelines.pretrain import needs_actions, resolve_device, to_tensors
 from pipelines.progress import FrameProgress
 from pipelines.run_dir import (
     MetricsLog,
+    check_same_settings,
     last_checkpoint,
     new_checkpoint_dir,
     publish_checkpoint,
+    refuse_existing,
     write_json,
 )
 
@@ -623,12 +625,7 @@ def load_policy(run: Path, device: torch.device) -> tuple[ActorCritic, BeliefMod
 def check_resumable(run: Path, config: FinetuneConfig) -> None:
     if last_checkpoint(run) is None:
         raise ValueError(f"{run} has no checkpoint to resume from")
-    saved = json.loads((run / "config.json").read_text())
-    asked = config.to_json()
-    differing = [k for k in RESUME_IDENTITY if saved.get(k) != asked[k]]
-    if differing:
-        shown = ", ".join(f"{k} {saved.get(k)!r} (asked {asked[k]!r})" for k in differing)
-        raise ValueError(f"{run} was trained with other settings: {shown}")
+    check_same_settings(run, config.to_json(), RESUME_IDENTITY)
 
 
 def training_tasks(config: FinetuneConfig, split: str = "train") -> list[TaskVariations]:
@@ -670,9 +667,7 @@ def finetune(config: FinetuneConfig) -> Path:
     """Train (or continue) the agent, and the belief where it learns; return the run dir."""
     run = config.out
     device = resolve_device(config.device)
-    if run.exists() and any(run.iterdir()) and not config.resume:
-        raise ValueError(f"{run} exists; pass --resume to continue that run, or choose "
-                         "another --out")
+    refuse_existing(run, config.resume)
     resumed = config.resume and run.exists() and last_checkpoint(run) is not None
     if resumed:
         check_resumable(run, config)

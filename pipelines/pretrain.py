@@ -7,7 +7,6 @@ model and optimiser, the training loop, then checkpoints and evaluation.
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -29,9 +28,11 @@ from pipelines.probe import probe_beliefs
 from pipelines.progress import StepProgress
 from pipelines.run_dir import (
     MetricsLog,
+    check_same_settings,
     last_checkpoint,
     new_checkpoint_dir,
     publish_checkpoint,
+    refuse_existing,
     write_json,
 )
 
@@ -211,12 +212,7 @@ def restore(run: Path, config: PretrainConfig, device: torch.device):
     checkpoint = last_checkpoint(run)
     if checkpoint is None:
         raise ValueError(f"{run} has no checkpoint to resume from")
-    saved = json.loads((run / "config.json").read_text())
-    differing = [k for k in RESUME_IDENTITY if saved.get(k) != config.to_json()[k]]
-    if differing:
-        shown = ", ".join(f"{k} {saved.get(k)!r} (asked {config.to_json()[k]!r})"
-                          for k in differing)
-        raise ValueError(f"{run} was trained with other settings: {shown}")
+    check_same_settings(run, config.to_json(), RESUME_IDENTITY)
     belief = load_belief(checkpoint, expected_type=config.belief, device=device)
     # our own file, written by this code: tensors and plain containers only
     state = torch.load(checkpoint / TRAINER_STATE, map_location="cpu", weights_only=True)
@@ -227,9 +223,7 @@ def pretrain(config: PretrainConfig) -> Path:
     """Train (or continue) a belief model; return the run directory."""
     run = config.out
     device = resolve_device(config.device)
-    if run.exists() and any(run.iterdir()) and not config.resume:
-        raise ValueError(f"{run} exists; pass --resume to continue that run, or choose "
-                         "another --out")
+    refuse_existing(run, config.resume)
     prepared = prepare_data(config)
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)

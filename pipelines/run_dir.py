@@ -25,6 +25,22 @@ def write_json(path: Path, obj: dict) -> None:
     os.replace(tmp, path)
 
 
+def refuse_existing(run: Path, resume: bool) -> None:
+    """A new run needs an empty or missing directory; ``--resume`` is how to continue one."""
+    if run.exists() and any(run.iterdir()) and not resume:
+        raise ValueError(f"{run} exists; pass --resume to continue that run, or choose "
+                         "another --out")
+
+
+def check_same_settings(run: Path, asked: dict, keys: tuple[str, ...]) -> None:
+    """Refuse to resume ``run`` with settings (``keys`` of its config.json) other than its own."""
+    saved = json.loads((Path(run) / "config.json").read_text())
+    differing = [k for k in keys if saved.get(k) != asked[k]]
+    if differing:
+        shown = ", ".join(f"{k} {saved.get(k)!r} (asked {asked[k]!r})" for k in differing)
+        raise ValueError(f"{run} was trained with other settings: {shown}")
+
+
 def last_checkpoint(run: Path) -> Path | None:
     last = Path(run) / CHECKPOINTS / LAST
     return last.resolve() if last.exists() else None
