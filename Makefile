@@ -32,10 +32,23 @@ lint: $(STAMP)
 test: $(STAMP) lint
 	$(PY) -m pytest -q
 
+# The whole pipeline at a small scale: collect, pretrain, finetune (belief frozen), evaluate,
+# plot. Each step resumes (or is skipped) when its output is there already.
 demo: $(STAMP)
 	$(VENV)/bin/craft collect $(DEMO)/ml10 --benchmark ML10 --variations 2 --meta-episodes 1 \
 	  --episodes-per-meta 2 --max-steps 500 --workers 2 --seed 0 --resume
 	$(VENV)/bin/craft info $(DEMO)/ml10
+	$(VENV)/bin/craft pretrain $(DEMO)/ml10 --out $(DEMO)/pretrain --belief craft --steps 60 \
+	  --batch-size 4 --checkpoint-every 30 --seed 0 --resume
+	$(VENV)/bin/craft probe $(DEMO)/pretrain $(DEMO)/ml10
+	$(VENV)/bin/craft finetune --out $(DEMO)/finetune --belief craft --belief-init $(DEMO)/pretrain \
+	  --belief-mode frozen --benchmark ML10 --frames 4000 --num-envs 2 --episodes-per-meta 2 \
+	  --checkpoint-every 1 --seed 0 --resume
+	rm -rf $(DEMO)/report
+	$(VENV)/bin/craft evaluate $(DEMO)/finetune --benchmark ML10 --split all --variations 1 \
+	  --episodes-per-meta 2 --out $(DEMO)/report --seed 0
+	$(VENV)/bin/craft plot $(DEMO)/finetune --out $(DEMO)/figures --dataset $(DEMO)/ml10
+	@echo "demo outputs in $(DEMO): ml10/ pretrain/ finetune/ report/report.md figures/"
 
 clean:
 	rm -rf $(DEMO)

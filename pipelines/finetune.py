@@ -705,6 +705,8 @@ def finetune(config: FinetuneConfig) -> Path:
                 "policy_config": asdict(agent.config),
                 "belief_config": None if belief is None else asdict(belief.config),
                 "tasks": [t.name for t in tasks]})
+        if learner.update >= config.updates:  # resumed a finished run: nothing to do
+            return run
         experience = (Experience.open(run, config, learner.experience_meta_episodes)
                       if config.experience else None)
         if buffer is not None:
