@@ -111,6 +111,13 @@ def test_frozen_belief_stays_bit_identical(tmp_path):
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in lines] == [1, 2] and lines[-1]["frames"] == 96
     assert "elbo_loss" not in lines[-1] and lines[-1]["elbo_s"] < 1e-3
+    # resuming a finished run changes nothing, and leaves its experience dataset complete
+    from craft_data.collection_store import collection_status
+
+    finetune(FinetuneConfig(out=run, belief="craft", belief_init=str(init), belief_mode="frozen",
+                            frames=96, resume=True, **TINY))
+    assert [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()] == lines
+    assert collection_status(run / "experience").complete
 
 
 def read_metrics(run):
