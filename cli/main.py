@@ -287,6 +287,8 @@ def plot(
         help="Rollouts: steps per episode (default: the run's).")] = None,
     workers: Annotated[int, typer.Option(help="Rollouts: environment processes.")] = 2,
     seed: Annotated[int, typer.Option(help="Seeds the rollouts and the UMAP layout.")] = 0,
+    smooth: Annotated[int, typer.Option(
+        help="Learning curves: trailing mean over N logged points (1: raw).")] = 1,
 ) -> None:
     """The paper's figures as PNG files: learning curves of several runs on shared axes, and
     the belief's pairwise, UMAP and heatmap figures."""
@@ -294,7 +296,8 @@ def plot(
 
     config = run_or_fail(lambda: PlotConfig(
         runs=runs, out=out, dataset=dataset, variations=variations,
-        episodes_per_meta=episodes_per_meta, max_steps=max_steps, workers=workers, seed=seed))
+        episodes_per_meta=episodes_per_meta, max_steps=max_steps, workers=workers, seed=seed,
+        smooth=smooth))
     paths = run_or_fail(lambda: make_plots(config))
     typer.echo(f"wrote {len(paths)} figures to {out}:")
     for path in paths:

@@ -70,13 +70,14 @@ class PlotConfig:
     state_key: str = "observation.state"
     reward_key: str = "next.reward"
     seed: int = 0  # rollouts' draws and the UMAP layout
+    smooth: int = 1  # learning curves: trailing mean over this many logged points (1: raw)
 
     def __post_init__(self) -> None:
         self.runs = [Path(r) for r in self.runs]
         self.out = Path(self.out)
         if not self.runs:
             raise ValueError("give at least one run directory")
-        for name in ("variations", "workers"):
+        for name in ("variations", "workers", "smooth"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name} must be at least 1, got {getattr(self, name)}")
         for name in ("episodes_per_meta", "max_steps"):
@@ -110,7 +111,8 @@ def make_plots(config: PlotConfig) -> list[Path]:
                              "pretraining run?): pass --dataset to read its beliefs on data")
     config.out.mkdir(parents=True, exist_ok=True)
     groups = group_runs([r for r in records if r.has("frames")])
-    written = [path for curve in CURVES if (path := plot_curve(groups, config.out, *curve))]
+    written = [path for curve in CURVES
+               if (path := plot_curve(groups, config.out, *curve, smooth=config.smooth))]
     data = _load_dataset(config, believers) if config.dataset and believers else None
     for record in believers:
         latents = (dataset_latents(record, data, config) if data is not None
@@ -121,10 +123,19 @@ def make_plots(config: PlotConfig) -> list[Path]:
 
 # -- learning curves -----------------------------------------------------------------------------
 
-def _values(record: RunRecord, split: str, key: str, minus: str | None
+def trailing_mean(values: np.ndarray, window: int) -> np.ndarray:
+    """Mean of each point and the ``window - 1`` before it (fewer at the start)."""
+    if window <= 1 or len(values) == 0:
+        return values
+    sums = np.cumsum(np.r_[0.0, values])
+    counts = np.minimum(np.arange(1, len(values) + 1), window)
+    return (sums[1:] - sums[np.arange(1, len(values) + 1) - counts]) / counts
+
+
+def _values(record: RunRecord, split: str, key: str, minus: str | None, smooth: int = 1
             ) -> tuple[np.ndarray, np.ndarray, bool]:
     """(frames, values, evaluated) of one curve of one run: evaluation lines where the run has
-    them, else (train only) the training rollouts."""
+    them, else (train only) the training rollouts; ``smooth`` > 1 takes trailing means."""
     evaluated = record.has(f"eval_{split}_{key}")
     if evaluated:
         key, minus = f"eval_{split}_{key}", minus and f"eval_{split}_{minus}"
@@ -135,12 +146,12 @@ def _values(record: RunRecord, split: str, key: str, minus: str | None
         other_frames, other = record.series(minus)
         keep = np.isin(frames, other_frames)
         frames, values = frames[keep], values[keep] - other[np.isin(other_frames, frames)]
-    return frames, values, evaluated
+    return frames, trailing_mean(values, smooth), evaluated
 
 
-def _group_curve(group: RunGroup, split: str, key: str, minus: str | None):
+def _group_curve(group: RunGroup, split: str, key: str, minus: str | None, smooth: int = 1):
     """(frames, mean, std or None, evaluated) over the group's runs at their common frames."""
-    curves = [_values(r, split, key, minus) for r in group.runs]
+    curves = [_values(r, split, key, minus, smooth) for r in group.runs]
     curves = [c for c in curves if len(c[0])]
     if not curves:
         return None
@@ -162,13 +173,14 @@ def group_colours(groups: Sequence[RunGroup]) -> dict[str, tuple]:
 
 
 def plot_curve(groups: Sequence[RunGroup], out: Path, stem: str, title: str, ylabel: str,
-               key: str, minus: str | None) -> Path | None:
+               key: str, minus: str | None, smooth: int = 1) -> Path | None:
     """One figure, a panel per split that any run has data for; None if none has."""
     import matplotlib.pyplot as plt
     from matplotlib.ticker import EngFormatter
 
     colours = group_colours(groups)
-    panels = {split: [(g, c) for g in groups if (c := _group_curve(g, split, key, minus))]
+    panels = {split: [(g, c) for g in groups
+                      if (c := _group_curve(g, split, key, minus, smooth))]
               for split in ("train", "test")}
     panels = {split: lines for split, lines in panels.items() if lines}
     if not panels:
@@ -201,7 +213,7 @@ def plot_curve(groups: Sequence[RunGroup], out: Path, stem: str, title: str, yla
     rows = -(-len(legend) // 3)
     fig.legend(list(legend.values()), list(legend), loc="lower center", fontsize=8,
                ncol=min(3, len(legend)), frameon=False)
-    fig.suptitle(title)
+    fig.suptitle(title + (f" (trailing mean of {smooth} logged points)" if smooth > 1 else ""))
     fig.tight_layout(rect=(0, 0.05 + 0.045 * rows, 1, 1))
     path = out / f"{stem}.png"
     fig.savefig(path, dpi=DPI)

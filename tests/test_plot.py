@@ -216,3 +216,11 @@ def test_cli_writes_figures_and_table(runs, tmp_path):
     result = invoke_craft("plot", *runs[:2], "--out", tmp_path / "figures")
     assert result.exit_code == 0, result.output
     assert {p.name for p in (tmp_path / "figures").iterdir()} == CURVES
+
+
+def test_trailing_mean_by_hand():
+    from pipelines.plots import trailing_mean
+
+    values = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    assert trailing_mean(values, 3).tolist() == [1.0, 1.5, 2.0, 3.0, 4.0]
+    assert trailing_mean(values, 1).tolist() == values.tolist()
