@@ -161,4 +161,6 @@ def test_probe_command_and_eval_probe(tmp_path):
     assert table["positions"] == [1, 10, 59] and table["tasks"] == ["reach-v3"]
     assert table["chance"] == 1.0 and table["reward_r2"]["59"] is not None
     text = invoke_craft("probe", run, data).stdout
-    assert "goal_r2_mean" in text and "p=100" in text
+    # default positions 1, 10, 100, ...: those beyond the 60-frame contexts are left out
+    assert text.splitlines()[1].split() == ["metric", "p=1", "p=10"]
+    assert "goal_r2_mean" in text
