@@ -88,20 +88,6 @@ class RotaryAttention(nn.Module):
         return self.resid_dropout(self.proj(y.transpose(1, 2).reshape(B, T, H * hd)))
 
 
-    def attend_cached(self, q: Tensor, k: Tensor, v: Tensor, mask: Tensor) -> Tensor:
-        """One query per row over cached keys and values (incremental inference, no dropout).
-
-        q (B, H, 1, hd); k, v (B, H, L, hd) views of the cache; mask (B, 1, 1, L) bool. Two
-        small matmuls: SDPA's CPU kernel, built for long query blocks, costs several times more
-        for a single query (measured: about 6 ms a call at 2,000 cached tokens, batch 10).
-        """
-        scores = torch.matmul(q, k.transpose(-1, -2)) * q.shape[-1] ** -0.5  # (B, H, 1, L)
-        weights = scores.masked_fill(~mask, float("-inf")).softmax(dim=-1)
-        y = torch.matmul(weights, v)  # (B, H, 1, hd)
-        B, H, T, hd = y.shape
-        return self.proj(y.transpose(1, 2).reshape(B, T, H * hd))
-
-
 class FeedForward(nn.Module):
     def __init__(self, config: CraftConfig):
         super().__init__()
@@ -142,7 +128,7 @@ class SelfAttentionBlock(nn.Module):
         slots = torch.arange(n_max + 1, device=x.device)
         mask = (slots[None] <= pos)[:, None, None]  # (B, 1, 1, L): own row's tokens only
         q = a.q(h, rope, pos).to(k_cache.dtype)
-        x = x + a.attend_cached(q, k_cache[:, :, :n_max + 1], v_cache[:, :, :n_max + 1], mask)
+        x = x + a.attend(q, k_cache[:, :, :n_max + 1], v_cache[:, :, :n_max + 1], mask=mask)
         return x + self.ffn(self.ln_2(x))
 
 
@@ -179,8 +165,8 @@ class CrossAttentionBlock(nn.Module):
         mask[:, 0] |= pos[:, 0] == 0
         a = self.attn
         q = a.q(self.ln_1(x), rope, pos).to(k_cache.dtype)
-        x = x + a.attend_cached(q, k_cache[:, :, :n_max], v_cache[:, :, :n_max],
-                                mask[:, None, None])
+        x = x + a.attend(q, k_cache[:, :, :n_max], v_cache[:, :, :n_max],
+                         mask=mask[:, None, None])
         return x + self.ffn(self.ln_2(x))
 
     def cache_key(self, u_s: Tensor, rope: RotaryEmbedding, k_cache: Tensor,
