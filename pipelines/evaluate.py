@@ -740,8 +740,9 @@ def format_report(report: dict) -> str:
         f"Agent: {_subject(config)}. One meta-episode of n_H = {config['episodes_per_meta']} "
         f"episodes of H = {config['max_steps']} steps per variation, the first "
         f"{config['variations']} variations of each task (benchmark seed "
-        f"{config['benchmark_seed']}, seed {config['seed']}); mean action, the belief carried "
-        "over the meta-episode. Cells: mean ± std over the variations.", ""]
+        f"{config['benchmark_seed']}, seed {config['seed']})"
+        + ("; mean action, the belief carried over the meta-episode" if config["agent"] == "policy"
+           else "") + ". Cells: mean ± std over the variations.", ""]
     if config["benchmark"] == "ML10":
         lines += ["The CRAFT column is the paper's figures (its tables *Return comparison* and "
                   "*Success rate comparison* on ML-10), for reference; they were not produced "
