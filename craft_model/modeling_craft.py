@@ -100,8 +100,8 @@ class FeedForward(nn.Module):
         return self.net(x)
 
 
-class SelfAttentionBlock(nn.Module):
-    """Pre-norm causal self-attention block with RoPE (state encoder and reward stream)."""
+class AttentionBlock(nn.Module):
+    """Pre-norm attention and feed-forward, the layers both block kinds share."""
 
     def __init__(self, config: CraftConfig):
         super().__init__()
@@ -109,6 +109,10 @@ class SelfAttentionBlock(nn.Module):
         self.attn = RotaryAttention(config)
         self.ln_2 = nn.LayerNorm(config.d_model)
         self.ffn = FeedForward(config)
+
+
+class SelfAttentionBlock(AttentionBlock):
+    """Pre-norm causal self-attention block with RoPE (state encoder and reward stream)."""
 
     def forward(self, x: Tensor, rope: RotaryEmbedding) -> Tensor:
         """Full pass over positions 0..T-1 of x (B, T, d)."""
@@ -132,17 +136,10 @@ class SelfAttentionBlock(nn.Module):
         return x + self.ffn(self.ln_2(x))
 
 
-class CrossAttentionBlock(nn.Module):
+class CrossAttentionBlock(AttentionBlock):
     """The one-step-shifted cross-attention: query at position i+1 (the state stream), keys
     u^s_j and values u^r_j at positions j <= i. Pre-norm on the query stream; keys and values
     come already normalised from their stacks."""
-
-    def __init__(self, config: CraftConfig):
-        super().__init__()
-        self.ln_1 = nn.LayerNorm(config.d_model)
-        self.attn = RotaryAttention(config)
-        self.ln_2 = nn.LayerNorm(config.d_model)
-        self.ffn = FeedForward(config)
 
     def forward(self, x: Tensor, keys: Tensor, values: Tensor, rope: RotaryEmbedding) -> Tensor:
         """x (B, T-1, d): queries at positions 1..T-1; keys, values (B, T-1, d) at 0..T-2."""
