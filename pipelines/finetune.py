@@ -771,7 +771,7 @@ def _train(config: FinetuneConfig, run: Path, learner: Learner, venv: MetaVector
                 record.update(evaluate_agent(config, eval_envs, agent, belief, device))
 
             seconds = rollout_s + elbo_s + ppo_s + io_s
-            record.update({k: v for k, v in stats.items()})
+            record.update(stats)
             record.update(losses)
             record.update({"sps": rollout.frames / seconds, "rollout_sps":
                            rollout.frames / rollout_s, "rollout_s": rollout_s, "elbo_s": elbo_s,

@@ -45,7 +45,7 @@ def reach_tasks():
 
 
 def test_belief_context_spans_the_meta_episode_and_is_cleared_after(reach_tasks):
-    belief, agent = tiny_belief(), None
+    belief = tiny_belief()
     agent = build_agent(belief)
     with MetaVectorEnv(reach_tasks, num_envs=2, workers=1, episodes_per_meta=3,
                        max_steps=8) as venv:
@@ -95,9 +95,15 @@ def test_no_ppo_gradient_reaches_the_belief(reach_tasks):
         assert p.grad is None or torch.all(p.grad == 0), name
     for k, v in belief.state_dict().items():
         assert torch.equal(v, before[k]), k
-    # the agent did learn
+    # the update did change the agent (the isolation above is not for want of learning) ...
+    actor_before = [p.detach().clone() for p in agent.actor.parameters()]
     ppo_step(agent, optimizer, rollout, ReturnScaler(0.99), PPOConfig(num_minibatches=2), CPU,
              torch.Generator().manual_seed(0))
+    assert any(not torch.equal(a, p) for a, p in zip(actor_before, agent.actor.parameters(),
+                                                     strict=True))
+    # ... and ppo_step, which reads the rollout's stored beliefs, left the belief alone too
+    for name, p in belief.named_parameters():
+        assert p.grad is None or torch.all(p.grad == 0), name
 
 
 def test_frozen_belief_stays_bit_identical(tmp_path):
