@@ -68,6 +68,19 @@ def collection_features(state_dim: int, action_dim: int, record_actions: bool,
     return features
 
 
+def recording_features(state_names: list[str], with_success: bool) -> dict:
+    """The LeRobot feature spec of an imported recording (``craft import-mcap``): action-free,
+    no goal or meta-episode columns; the state's dimensions named after its source fields."""
+    features = {
+        "observation.state": _feature("float32", (len(state_names),), list(state_names)),
+        "next.reward": _feature("float32", (1,)),
+        "next.done": _feature("bool", (1,)),
+    }
+    if with_success:
+        features["next.success"] = _feature("bool", (1,))
+    return features
+
+
 def has_visual_features(features: dict) -> bool:
     return any(ft["dtype"] in IMAGE_DTYPES for ft in features.values())
 
@@ -108,9 +121,11 @@ def fast_state_only_writes(dataset: LeRobotDataset) -> Iterator[None]:
         _dataset_writer.embed_images = original
 
 
-def create_dataset(root: Path, repo_id: str, features: dict) -> LeRobotDataset:
+def create_dataset(root: Path, repo_id: str, features: dict, fps: int = FPS,
+                   robot_type: str | None = ROBOT_TYPE) -> LeRobotDataset:
+    """A new empty dataset (``fps`` and ``robot_type``: MetaWorld's unless a recording's)."""
     return LeRobotDataset.create(
-        repo_id, fps=FPS, features=features, root=root, robot_type=ROBOT_TYPE,
+        repo_id, fps=fps, features=features, root=root, robot_type=robot_type,
         use_videos=False, video_backend=VIDEO_BACKEND,
     )
 
