@@ -59,30 +59,3 @@ def resolve_dataset(name: str | Path, download_media: bool = False) -> Path:
             return root
     raise ValueError(f"cannot open dataset {name}: not found locally, and the hub gave "
                      f"{'; '.join(errors)} (offline? a copy must be in {hub_cache_dir()})")
-
-
-# What a belief checkpoint on a hub consists of; nothing else is fetched (never a pickle).
-MODEL_FILES = ["config.json", "model.safetensors", "README.md", "eval.json"]
-
-
-def resolve_model(name: str | Path) -> Path:
-    """A belief checkpoint: a local path as is, or a hub model id's cached snapshot.
-
-    Online the snapshot is downloaded (or refreshed) into huggingface_hub's cache; with
-    ``HF_HUB_OFFLINE=1`` a cached copy is returned without a network call. Only JSON,
-    safetensors and the model card are fetched.
-    """
-    path = Path(name).expanduser()
-    if path.exists():
-        return path
-    name = str(name)
-    if not REPO_ID.match(name):
-        raise ValueError(f"{name} is neither a path nor a hub model id (owner/name)")
-    try:
-        # the cache directory read at each call (huggingface_hub reads it once, at import)
-        return Path(snapshot_download(name, repo_type="model", allow_patterns=MODEL_FILES,
-                                      cache_dir=os.getenv("HF_HUB_CACHE")))
-    except Exception as e:  # noqa: BLE001 - the hub's many error types, reported in one line
-        raise ValueError(f"cannot open belief model {name}: not a local path, and the hub gave "
-                         f"{e.__class__.__name__}: {str(e).splitlines()[0] if str(e) else ''} "
-                         "(offline? the model must be in the huggingface_hub cache)") from None

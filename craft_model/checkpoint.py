@@ -3,6 +3,18 @@
 A checkpoint is a directory with
   config.json        {"format": "craft-belief", "version": 1, "model_type": ..., "config": {...}}
   model.safetensors  weights and the normalisation buffers
+
+``load_belief`` takes a local path or a hub model id (``owner/name``, see ``resolve_model``).
+What it trusts, since a hub model is anybody's upload:
+  - it opens exactly two files, config.json (parsed as JSON) and model.safetensors (read with
+    safetensors, which holds raw tensors and cannot run code); it never unpickles anything, and
+    any other file of the directory or snapshot (a planted ``*.pt``, ``*.bin``, ``*.pkl``) is
+    never opened;
+  - a config.json with keys or config fields the model type does not know, or a
+    model.safetensors whose tensor names or shapes differ from the model its config builds, is
+    refused with a ValueError that names the key or tensor;
+  - the model card (README.md) and eval.json are for people: nothing is built from them, so
+    their content, whatever it is, cannot change what is loaded.
 """
 
 from __future__ import annotations
@@ -10,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 from pathlib import Path
 
 import torch
@@ -114,15 +127,59 @@ def save_belief(belief: BeliefModel, directory: str | os.PathLike) -> Path:
     return directory
 
 
-def _resolve(path: Path) -> Path:
-    if path.is_file():
-        path = path.parent
+# What a belief checkpoint on a hub consists of; nothing else is fetched (never a pickle).
+MODEL_FILES = [CONFIG_NAME, WEIGHTS_NAME, "README.md", "eval.json"]
+HUB_MODEL_ID = re.compile(r"^[\w.-]+/[\w.-]+$")
+
+
+def resolve_model(name: str | os.PathLike) -> Path:
+    """A belief checkpoint: a local path as is, or a hub model id's cached snapshot.
+
+    Online the snapshot is downloaded (or refreshed) into huggingface_hub's cache; with
+    ``HF_HUB_OFFLINE=1`` a cached copy is returned without a network call. Only the files of
+    MODEL_FILES are fetched (JSON, safetensors and the model card).
+    """
+    path = Path(name).expanduser()
+    if path.exists():
+        return path
+    name = str(name)
+    if not HUB_MODEL_ID.match(name):
+        raise ValueError(f"{name} is neither a path nor a hub model id (owner/name)")
+    from huggingface_hub import snapshot_download  # only when a hub id is given
+
+    try:
+        # the cache directory read at each call (huggingface_hub reads it once, at import)
+        return Path(snapshot_download(name, repo_type="model", allow_patterns=MODEL_FILES,
+                                      cache_dir=os.getenv("HF_HUB_CACHE")))
+    except Exception as e:  # noqa: BLE001 - the hub's many error types, reported in one line
+        raise ValueError(f"cannot open belief model {name}: not a local path, and the hub gave "
+                         f"{e.__class__.__name__}: {str(e).splitlines()[0] if str(e) else ''} "
+                         "(offline? the model must be in the huggingface_hub cache)") from None
+
+
+def checkpoint_dir(path: str | os.PathLike) -> Path:
+    """The directory holding config.json and model.safetensors that ``path`` names.
+
+    path: a checkpoint directory, one of its files, a run directory (its checkpoints/last), or
+    a hub model id (its snapshot, which must hold the checkpoint at the top).
+    """
+    local = Path(path).expanduser()
+    if not local.exists():
+        if not HUB_MODEL_ID.match(str(path)):
+            raise ValueError(f"no belief checkpoint at {local}: no such path (nor a hub model "
+                             "id, owner/name)")
+        snapshot = resolve_model(path)
+        if not (snapshot / CONFIG_NAME).is_file():
+            raise ValueError(f"hub model {path} holds no {CONFIG_NAME}: not a belief checkpoint")
+        return snapshot
+    if local.is_file():
+        local = local.parent
     # a run directory has its own config.json beside checkpoints/: the checkpoint wins
-    for candidate in (path / "checkpoints" / "last", path):
+    for candidate in (local / "checkpoints" / "last", local):
         if (candidate / CONFIG_NAME).is_file():
             return candidate
     raise ValueError(
-        f"no belief checkpoint at {path}: expected {CONFIG_NAME} there or in checkpoints/last/"
+        f"no belief checkpoint at {local}: expected {CONFIG_NAME} there or in checkpoints/last/"
     )
 
 
@@ -130,10 +187,11 @@ def load_belief(path: str | os.PathLike, expected_type: str | None = None,
                 device: str | torch.device = "cpu") -> BeliefModel:
     """Rebuild a saved belief model, in eval mode.
 
-    path: a checkpoint directory, one of its files, or a run directory containing
-    checkpoints/last/. expected_type: raise unless the checkpoint is of this model type.
+    path: a checkpoint directory, one of its files, a run directory containing
+    checkpoints/last/, or a hub model id. expected_type: raise unless the checkpoint is of this
+    model type. Reads config.json and model.safetensors only (see the module docstring).
     """
-    directory = _resolve(Path(path))
+    directory = checkpoint_dir(path)
     try:
         meta = json.loads((directory / CONFIG_NAME).read_text())
     except json.JSONDecodeError as err:

@@ -7,6 +7,7 @@ import os
 import shutil
 
 import pytest
+import torch
 from conftest import run_craft
 
 from craft_data.hub import resolve_dataset
@@ -45,30 +46,176 @@ def test_unknown_repo_offline_is_a_clear_error(tmp_path, monkeypatch):
         resolve_dataset("no such dir")
 
 
-def test_belief_model_id_loads_offline_from_the_hub_cache(tmp_path, monkeypatch):
+def place_model_in_hub_cache(checkpoint, cache, repo_id, commit="b" * 40):
+    """The layout huggingface_hub's snapshot_download leaves for a model repo."""
+    repo = cache / f"models--{repo_id.replace('/', '--')}"
+    snapshot = repo / "snapshots" / commit
+    shutil.copytree(checkpoint, snapshot)
+    (repo / "refs").mkdir(exist_ok=True)
+    (repo / "refs" / "main").write_text(commit)
+    return snapshot
+
+
+@pytest.fixture
+def offline_hub(tmp_path, monkeypatch):
+    """An empty huggingface_hub cache, offline: HF_HUB_OFFLINE for fresh processes, and the
+    library's own switch (read once, at import) for this one."""
+    import huggingface_hub.constants
+
+    cache = tmp_path / "hub"
+    cache.mkdir()
+    monkeypatch.setenv("HF_HUB_CACHE", str(cache))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
+    return cache
+
+
+def tiny_craft(tmp_path, name="belief"):
     from conftest import tiny_sizes
 
-    from craft_data.hub import resolve_model
     from craft_model import build_belief, save_belief
+
+    torch.manual_seed(0)
+    return save_belief(build_belief("craft", state_dim=39, action_dim=4, **tiny_sizes("craft")),
+                       tmp_path / name)
+
+
+def test_belief_model_id_loads_offline_from_the_hub_cache(tmp_path, offline_hub):
+    from conftest import tiny_sizes
+
+    from craft_model.checkpoint import resolve_model
     from pipelines.finetune import FinetuneConfig, prepare_belief
 
-    saved = save_belief(build_belief("craft", state_dim=39, action_dim=4,
-                                     **tiny_sizes("craft")), tmp_path / "belief")
-    repo = tmp_path / "hub" / "models--someone--craft-reach"
-    snapshot = repo / "snapshots" / ("b" * 40)
-    shutil.copytree(saved, snapshot)
-    (repo / "refs").mkdir()
-    (repo / "refs" / "main").write_text("b" * 40)
-    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hub"))
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    saved = tiny_craft(tmp_path)
+    snapshot = place_model_in_hub_cache(saved, offline_hub, "someone/craft-reach")
     assert resolve_model("someone/craft-reach") == snapshot
     config = FinetuneConfig(out=tmp_path / "run", belief="craft",
                             belief_init="someone/craft-reach", belief_mode="frozen",
                             benchmark="reach-v3", num_envs=1, episodes_per_meta=1,
                             max_steps=10, frames=10)
-    import torch
-
     belief = prepare_belief(config, torch.device("cpu"))
     assert belief.config.d_model == tiny_sizes("craft")["d_model"]
     with pytest.raises(ValueError, match="cannot open belief model nobody/nothing"):
         resolve_model("nobody/nothing")
+
+
+def test_load_belief_and_craft_probe_take_a_hub_model_id(small_collection, tmp_path,
+                                                         offline_hub):
+    from craft_model import load_belief
+    from craft_model.checkpoint import resolve_model
+
+    saved = tiny_craft(tmp_path)
+    snapshot = place_model_in_hub_cache(saved, offline_hub, "someone/craft-reach")
+    assert resolve_model("someone/craft-reach") == snapshot
+    loaded, original = load_belief("someone/craft-reach"), load_belief(saved)
+    assert all(torch.equal(loaded.state_dict()[k], v) for k, v in original.state_dict().items())
+    with pytest.raises(ValueError, match="cannot open belief model nobody/nothing"):
+        load_belief("nobody/nothing")
+    with pytest.raises(ValueError, match="no belief checkpoint at .*no such path"):
+        load_belief(tmp_path / "no" / "such" / "run")
+
+    # the CLI in a fresh process, offline: nothing imported before the environment is set
+    out = run_craft("probe", "someone/craft-reach", small_collection, "--json", "--positions",
+                    "1,10", env=dict(os.environ))
+    result = json.loads(out.stdout)
+    assert result["run"] == "someone/craft-reach" and result["model_type"] == "craft"
+    assert result["positions"] == [1, 10] and result["tasks"] == ["push-v3", "reach-v3"]
+
+
+def tampered(tmp_path, offline_hub, edit_config=None, edit_tensors=None) -> str:
+    """A tiny belief in the hub cache as ``someone/tampered``, its config or tensors edited."""
+    from safetensors.torch import load_file, save_file
+
+    saved = tiny_craft(tmp_path, "original")
+    repo = offline_hub / "models--someone--tampered"
+    shutil.rmtree(repo, ignore_errors=True)
+    snapshot = place_model_in_hub_cache(saved, offline_hub, "someone/tampered")
+    if edit_config is not None:
+        meta = json.loads((snapshot / "config.json").read_text())
+        edit_config(meta)
+        (snapshot / "config.json").write_text(json.dumps(meta))
+    if edit_tensors is not None:
+        tensors = load_file(str(snapshot / "model.safetensors"))
+        edit_tensors(tensors)
+        save_file(tensors, str(snapshot / "model.safetensors"))
+    return "someone/tampered"
+
+
+def test_a_tampered_hub_model_is_refused_naming_what_is_wrong(tmp_path, offline_hub):
+    from craft_model import load_belief
+
+    name = "state_embed.0.weight"
+    original = tiny_craft(tmp_path, "reference")
+    from safetensors.torch import load_file
+
+    assert name in load_file(str(original / "model.safetensors"))
+    cases = [
+        (dict(edit_config=lambda m: m.update(loader="os.system")),
+         r"unexpected keys \['loader'\]"),
+        (dict(edit_config=lambda m: m["config"].update(trust_remote_code=True)),
+         r"unexpected craft config fields \['trust_remote_code'\]"),
+        (dict(edit_config=lambda m: m["config"].update(d_model=32)),
+         r"does not match its craft config: .*: checkpoint \(16,?.*\) vs model \(32"),
+        (dict(edit_tensors=lambda t: t.update({name: torch.zeros(3, 3)})),
+         rf"does not match its craft config: {name}: checkpoint \(3, 3\) vs model"),
+        (dict(edit_tensors=lambda t: t.update(payload=torch.zeros(1))),
+         r"does not match its craft config: unexpected payload"),
+        (dict(edit_tensors=lambda t: t.pop(name)),
+         rf"does not match its craft config: missing {name}"),
+    ]
+    for edits, message in cases:
+        repo_id = tampered(tmp_path, offline_hub, **edits)
+        with pytest.raises(ValueError, match=message):
+            load_belief(repo_id)
+
+
+class Payload:
+    """Unpickling this creates ``marker``: proof that something was unpickled."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+OPENED: list[str] | None = None
+
+
+def record_open(event, args):
+    if event == "open" and OPENED is not None and isinstance(args[0], str | os.PathLike):
+        OPENED.append(os.fspath(args[0]))
+
+
+def test_a_pickle_planted_in_the_snapshot_is_never_read(tmp_path, offline_hub):
+    import pickle
+    import sys
+
+    from craft_model import load_belief
+
+    global OPENED
+    snapshot = place_model_in_hub_cache(tiny_craft(tmp_path), offline_hub, "someone/planted")
+    marker = tmp_path / "unpickled"
+    control = pickle.dumps(Payload(tmp_path / "control"))
+    pickle.loads(control)
+    assert (tmp_path / "control").exists()  # the payload works when something unpickles it
+    for name in ("trainer_state.pt", "pytorch_model.bin", "optimizer.pkl"):
+        (snapshot / name).write_bytes(pickle.dumps(Payload(marker)))
+    (snapshot / "checkpoints" / "last").mkdir(parents=True)  # where a run keeps its checkpoint
+    (snapshot / "checkpoints" / "last" / "config.json").write_text("not json")
+    (snapshot / "README.md").write_text("---\nmodel_type: gru\nconfig: {d_model: 9}\n---\n"
+                                         "!!python/object:os.system\n")  # a card is never read
+    (snapshot / "eval.json").write_text("{broken")
+
+    sys.addaudithook(record_open)
+    OPENED = []
+    try:
+        belief = load_belief("someone/planted")
+    finally:
+        opened, OPENED = OPENED, None
+    assert belief.model_type == "craft"
+    assert not marker.exists()
+    in_snapshot = {os.path.relpath(p, snapshot) for p in opened
+                   if os.path.abspath(p).startswith(str(snapshot))}
+    assert "config.json" in in_snapshot  # the hook saw the loader's reads
+    assert in_snapshot <= {"config.json", "model.safetensors"}, in_snapshot
