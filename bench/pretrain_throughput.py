@@ -78,12 +78,20 @@ def synthetic_contexts(n_contexts: int, length: int, episodes: int) -> ContextDa
         context_tasks=["t"] * n_contexts, context_groups=np.arange(n_contexts))
 
 
-def time_steps(step, steps: int, warmup: int = 2) -> float:
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_steps(step, steps: int, device: torch.device, warmup: int = 2) -> float:
+    """Seconds per step; on CUDA the queued kernels are waited for before the clock stops."""
     for _ in range(warmup):
         step()
+    sync(device)
     start = time.perf_counter()
     for _ in range(steps):
         step()
+    sync(device)
     return (time.perf_counter() - start) / steps
 
 
@@ -116,10 +124,8 @@ def throughput(args, device: torch.device) -> tuple[float, float]:
     # interleave the two so that machine noise hits both alike
     craft_t, bare_t = [], []
     for _ in range(args.rounds):
-        craft_t.append(time_steps(craft_step, args.steps))
-        bare_t.append(time_steps(bare_step, args.steps))
-        if device.type == "cuda":
-            torch.cuda.synchronize()
+        craft_t.append(time_steps(craft_step, args.steps, device))
+        bare_t.append(time_steps(bare_step, args.steps, device))
     return tokens / float(np.median(craft_t)), tokens / float(np.median(bare_t))
 
 
@@ -138,6 +144,18 @@ def peak_memory(device: torch.device, context: int, batch: int) -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, before / 1e6
 
 
+def print_peak_memory(device: str) -> None:
+    out = subprocess.run([sys.executable, __file__, "--memory-only", "--device", device],
+                         capture_output=True, text=True, check=True)
+    peak = json.loads(out.stdout)
+    if isinstance(peak, list):
+        print(f"peak RSS of a training step at context 5,000, batch 10: {peak[0]:.2f} GB "
+              f"(process before the step: {peak[1]:.2f} GB)  (goal < 8 GB)")
+    else:
+        print(f"peak CUDA memory of a training step at context 5,000, batch 10: {peak:.2f} GB "
+              "(goal < 8 GB)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--context", type=int, default=500, help="tokens per window (speed)")
@@ -147,6 +165,7 @@ def main() -> None:
     parser.add_argument("--device", default="auto")
     parser.add_argument("--dataset", help="a LeRobot dataset to time loading on")
     parser.add_argument("--repeat", type=int, default=1, help="read --dataset this many times")
+    parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory step")
     parser.add_argument("--memory-only", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     device = resolve_device(args.device)
@@ -162,15 +181,8 @@ def main() -> None:
     print(f"craft full training step:          {craft_tps:9,.0f} tokens/s")
     print(f"ratio craft / bare: {craft_tps / bare_tps:.2f}  (goal >= 0.80)")
 
-    out = subprocess.run([sys.executable, __file__, "--memory-only", "--device", args.device],
-                         capture_output=True, text=True, check=True)
-    peak = json.loads(out.stdout)
-    if isinstance(peak, list):
-        print(f"peak RSS of a training step at context 5,000, batch 10: {peak[0]:.2f} GB "
-              f"(process before the step: {peak[1]:.2f} GB)  (goal < 8 GB)")
-    else:
-        print(f"peak CUDA memory of a training step at context 5,000, batch 10: {peak:.2f} GB "
-              "(goal < 8 GB)")
+    if not args.no_memory:
+        print_peak_memory(args.device)
 
     if args.dataset:
         start = time.perf_counter()

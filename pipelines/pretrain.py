@@ -2,17 +2,27 @@
 
 Read top to bottom: the config, the data (contexts, held-out variations, statistics), the
 model and optimiser, the training loop, then checkpoints and evaluation.
+
+Under ``torchrun --nproc-per-node N`` the same command trains one model on N processes
+(DistributedDataParallel, see ``pipelines.distributed``): ``--batch-size`` contexts per process
+and step, each process drawing its own contexts (its sampler seeded from (seed, rank)), the
+gradients averaged, so every process holds the same weights after each step. Rank 0 alone
+writes the run directory (config.json records ``world_size``), and its checkpoints are those
+of a single-process run plus each rank's random-number state, so ``--resume`` with the same
+number of processes continues exactly where the run stopped.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
 
 from craft_data.contexts import (
     DEFAULT_REWARD_KEY,
@@ -24,6 +34,7 @@ from craft_data.contexts import (
     sample_windows,
 )
 from craft_model import MODEL_TYPES, BeliefModel, build_belief, load_belief, save_belief
+from pipelines.distributed import Ranks, weights_digest
 from pipelines.probe import probe_beliefs
 from pipelines.progress import StepProgress
 from pipelines.run_dir import (
@@ -48,7 +59,7 @@ class PretrainConfig:
     out: Path  # the run directory
     belief: str = "craft"  # craft, craft-sd, gru or varibad
     steps: int = 2000  # optimiser updates
-    batch_size: int = 10  # contexts per update
+    batch_size: int = 10  # contexts per update (per process under torchrun)
     context_len: int | None = None  # tokens per window; None: a whole meta-episode
     lr: float = 1e-3  # Adam, the paper's
     device: str = "auto"  # auto (CUDA with bf16 autocast when present), cpu, cuda, cuda:1
@@ -160,12 +171,26 @@ def build_model(config: PretrainConfig, prepared: PretrainData) -> BeliefModel:
 
 # -- training ------------------------------------------------------------------------------------
 
+class ElboObjective(nn.Module):
+    """The belief's ELBO as a module's forward: DistributedDataParallel averages the gradients
+    of what its wrapped module's forward computes, and a belief's forward is not its ELBO."""
+
+    def __init__(self, belief: BeliefModel) -> None:
+        super().__init__()
+        self.belief = belief
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        return self.belief.elbo(batch)
+
+
 def train_step(belief: BeliefModel, optimizer: torch.optim.Optimizer,
-               batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, float]:
-    """One ELBO update; bf16 autocast on CUDA."""
+               batch: dict[str, torch.Tensor], device: torch.device,
+               objective: nn.Module | None = None) -> dict[str, float]:
+    """One ELBO update; bf16 autocast on CUDA. ``objective`` computes the losses (an
+    :class:`ElboObjective` in DistributedDataParallel); default ``belief.elbo``."""
     belief.train()
     with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
-        losses = belief.elbo(batch)
+        losses = (objective or belief.elbo)(batch)
     optimizer.zero_grad(set_to_none=True)
     losses["loss"].backward()
     optimizer.step()
@@ -182,37 +207,66 @@ def validation_losses(belief: BeliefModel, prepared: PretrainData, windows: int,
     rng = np.random.default_rng([seed, 1])
     totals: dict[str, float] = {}
     n = 0
-    torch_state = torch.get_rng_state()
-    torch.manual_seed(seed)  # the ELBO samples beliefs: the same draws every evaluation
-    for start in range(0, windows, batch_size):
-        size = min(batch_size, windows - start)
-        batch = to_tensors(sample_windows(prepared.data, prepared.val, size,
-                                          prepared.context_len, rng), device)
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
-            losses = belief.elbo(batch)
-        for k, v in losses.items():
-            totals[k] = totals.get(k, 0.0) + float(v) * size
-        n += size
-    torch.set_rng_state(torch_state)
+    # the ELBO samples beliefs: the same draws every evaluation, and the training stream
+    # (on the CPU and, where the model is, on the GPU) continues untouched afterwards
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        torch.manual_seed(seed)
+        for start in range(0, windows, batch_size):
+            size = min(batch_size, windows - start)
+            batch = to_tensors(sample_windows(prepared.data, prepared.val, size,
+                                              prepared.context_len, rng), device)
+            with torch.autocast(device.type, dtype=torch.bfloat16,
+                                enabled=device.type == "cuda"):
+                losses = belief.elbo(batch)
+            for k, v in losses.items():
+                totals[k] = totals.get(k, 0.0) + float(v) * size
+            n += size
     return {k: v / n for k, v in totals.items()}
 
 
+def rng_state(rng: np.random.Generator, device: torch.device) -> dict:
+    """This process's random-number state: the sampler's, torch's, and the GPU's on CUDA (where
+    the ELBO draws its noise)."""
+    state = {"numpy_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state()}
+    if device.type == "cuda":
+        state["cuda_rng"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def set_rng_state(state: dict, rng: np.random.Generator, device: torch.device) -> None:
+    rng.bit_generator.state = state["numpy_rng"]
+    torch.set_rng_state(state["torch_rng"])
+    if device.type == "cuda" and "cuda_rng" in state:
+        torch.cuda.set_rng_state(state["cuda_rng"], device)
+
+
 def save_checkpoint(run: Path, belief: BeliefModel, optimizer: torch.optim.Optimizer, step: int,
-                    rng: np.random.Generator) -> Path:
+                    rng: np.random.Generator, device: torch.device,
+                    ranks: list[dict] | None = None) -> Path:
+    """The belief (unwrapped: the format of any run), optimiser, step and random state; with
+    several processes also ``ranks``, each rank's random state and weights digest."""
     tmp = new_checkpoint_dir(run, step)
     save_belief(belief, tmp)
-    torch.save({"step": step, "optimizer": optimizer.state_dict(),
-                "numpy_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state()},
-               tmp / TRAINER_STATE)
+    state = {"step": step, "optimizer": optimizer.state_dict(), **rng_state(rng, device)}
+    if ranks is not None:
+        state.update(world_size=len(ranks), ranks=ranks)
+    torch.save(state, tmp / TRAINER_STATE)
     return publish_checkpoint(run, tmp, step)
 
 
-def restore(run: Path, config: PretrainConfig, device: torch.device):
+def restore(run: Path, config: PretrainConfig, device: torch.device, world_size: int = 1):
     """(belief, trainer state) of the run's last checkpoint, for ``--resume``."""
     checkpoint = last_checkpoint(run)
     if checkpoint is None:
         raise ValueError(f"{run} has no checkpoint to resume from")
     check_same_settings(run, config.to_json(), RESUME_IDENTITY)
+    # --batch-size is per process: another process count would be another run
+    trained_by = json.loads((run / "config.json").read_text()).get("world_size", 1)
+    if trained_by != world_size:
+        how = ("without torchrun" if trained_by == 1
+               else f"under torchrun --nproc-per-node {trained_by}")
+        raise ValueError(f"{run} was trained by {trained_by} process(es), not {world_size} "
+                         f"(the batch size is per process); resume it {how}")
     belief = load_belief(checkpoint, expected_type=config.belief, device=device)
     # our own file, written by this code: tensors and plain containers only
     state = torch.load(checkpoint / TRAINER_STATE, map_location="cpu", weights_only=True)
@@ -220,25 +274,37 @@ def restore(run: Path, config: PretrainConfig, device: torch.device):
 
 
 def pretrain(config: PretrainConfig) -> Path:
-    """Train (or continue) a belief model; return the run directory."""
+    """Train (or continue) a belief model; return the run directory.
+
+    Under torchrun every process calls this with the same config (see the module docstring);
+    the process group lives as long as the call, and is destroyed also when it raises."""
+    ranks = Ranks.from_env()
+    device = ranks.device(resolve_device(config.device))
+    with ranks.group(device):
+        return _pretrain(config, ranks, device)
+
+
+def _pretrain(config: PretrainConfig, ranks: Ranks, device: torch.device) -> Path:
     run = config.out
-    device = resolve_device(config.device)
     refuse_existing(run, config.resume)
     prepared = prepare_data(config)
-    torch.manual_seed(config.seed)
-    rng = np.random.default_rng(config.seed)
+    torch.manual_seed(config.seed)  # the initial weights: the same on every rank
+    rng = ranks.numpy_rng(config.seed)
     resumed = config.resume and last_checkpoint(run) is not None
     if resumed:
-        belief, state = restore(run, config, device)
+        belief, state = restore(run, config, device, ranks.world_size)
         optimizer = torch.optim.Adam(belief.parameters(), lr=config.lr)
-        optimizer.load_state_dict(state["optimizer"])
-        rng.bit_generator.state = state["numpy_rng"]
-        torch.set_rng_state(state["torch_rng"])
+        optimizer.load_state_dict(state["optimizer"])  # rank 0's: the same on every rank
+        set_rng_state(state["ranks"][ranks.rank] if ranks.distributed else state, rng, device)
         start_step = int(state["step"])
     else:
         belief = build_model(config, prepared).to(device)
         optimizer = torch.optim.Adam(belief.parameters(), lr=config.lr)
         start_step = 0
+        if ranks.distributed:  # each rank its own ELBO noise from here on
+            torch.manual_seed(ranks.torch_seed(config.seed))
+    ranks.barrier()  # every rank has looked at the run directory before rank 0 writes to it
+    if not resumed and ranks.main:
         run.mkdir(parents=True, exist_ok=True)
         write_json(run / "config.json", {
             **config.to_json(), "model_config": dataclasses.asdict(belief.config),
@@ -246,43 +312,59 @@ def pretrain(config: PretrainConfig) -> Path:
                      "train_contexts": len(prepared.train), "val_contexts": len(prepared.val),
                      "context_len": prepared.context_len,
                      "tasks": sorted(set(prepared.data.context_tasks))},
-            "device": str(device),
+            "device": str(device), "world_size": ranks.world_size,
         })
-    log = MetricsLog(run / "metrics.jsonl", resume_step=start_step if resumed else None)
-    from torch.utils.tensorboard import SummaryWriter
+    objective = ranks.wrap(ElboObjective(belief), device) if ranks.distributed else None
+    log = tb = None
+    if ranks.main:
+        log = MetricsLog(run / "metrics.jsonl", resume_step=start_step if resumed else None)
+        from torch.utils.tensorboard import SummaryWriter
 
-    tb = SummaryWriter(str(run / "tensorboard"), purge_step=start_step if resumed else None)
+        tb = SummaryWriter(str(run / "tensorboard"), purge_step=start_step if resumed else None)
 
     tokens = 0
     tick = time.perf_counter()
-    with StepProgress(config.steps, start_step, config.show_progress, "pretrain") as bar:
+    with StepProgress(config.steps, start_step, config.show_progress and ranks.main,
+                      "pretrain") as bar:
         for step in range(start_step + 1, config.steps + 1):
             window = sample_windows(prepared.data, prepared.train, config.batch_size,
                                     prepared.context_len, rng)
-            losses = train_step(belief, optimizer, to_tensors(window, device), device)
+            losses = train_step(belief, optimizer, to_tensors(window, device), device,
+                                objective)
             tokens += int(window.valid.sum())
             if step % config.log_every == 0 or step == config.steps:
                 elapsed = time.perf_counter() - tick
-                record = {"step": step, **losses, "tokens_per_s": tokens / max(elapsed, 1e-9)}
-                log.write(record)
-                for k, v in record.items():
-                    if k != "step":
-                        tb.add_scalar(f"train/{k}", v, step)
+                # the losses of the whole step (the mean over ranks), the tokens of all ranks
+                mean = ranks.mean({**losses, "tokens": tokens}, device)
+                all_tokens = mean.pop("tokens") * ranks.world_size
+                record = {"step": step, **mean, "tokens_per_s": all_tokens / max(elapsed, 1e-9)}
+                if ranks.main:
+                    log.write(record)
+                    for k, v in record.items():
+                        if k != "step":
+                            tb.add_scalar(f"train/{k}", v, step)
                 bar.advance(1, **{k: record[k] for k in ("loss", "reward_mse", "kl",
                                                          "tokens_per_s")})
                 tokens, tick = 0, time.perf_counter()
             else:
                 bar.advance(1)
             if step % config.checkpoint_every == 0 or step == config.steps:
-                val = validation_losses(belief, prepared, config.val_windows, config.seed,
-                                        device, config.batch_size)
-                if val is not None:
-                    log.write({"step": step, **{f"val_{k}": v for k, v in val.items()}})
-                    for k, v in val.items():
-                        tb.add_scalar(f"val/{k}", v, step)
-                save_checkpoint(run, belief, optimizer, step, rng)
-    tb.close()
-    write_json(run / "eval.json", evaluate(belief, prepared, config, device))
+                # a collective (all ranks), then rank 0 alone: validation and the checkpoint
+                states = None
+                if ranks.distributed:
+                    states = ranks.gather({**rng_state(rng, device),
+                                           "weights_sha256": weights_digest(belief)})
+                if ranks.main:
+                    val = validation_losses(belief, prepared, config.val_windows, config.seed,
+                                            device, config.batch_size)
+                    if val is not None:
+                        log.write({"step": step, **{f"val_{k}": v for k, v in val.items()}})
+                        for k, v in val.items():
+                            tb.add_scalar(f"val/{k}", v, step)
+                    save_checkpoint(run, belief, optimizer, step, rng, device, states)
+    if ranks.main:
+        tb.close()
+        write_json(run / "eval.json", evaluate(belief, prepared, config, device))
     return run
 
 

@@ -277,3 +277,48 @@ def test_cuda_infer_matches_step(name, monkeypatch):
         mu_t, _ = belief.step(cache, states[:, t], rho[:, t], resets[:, t], prev)
         prev = actions[:, t]
         assert torch.allclose(mu_t, mu[:, t], atol=1e-4)
+
+
+DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs CUDA"))]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("name", MODELS)
+def test_bf16_autocast_infer_matches_step(name, device):
+    """Under bf16 autocast (how pretraining runs on a GPU) `step` and `infer` still give the
+    same beliefs, to bf16's rounding (8-bit mantissa: a few 2^-7 at values near 1)."""
+    belief = tiny(name).to(device).eval()
+    states, next_rewards, resets, actions = (x.to(device) for x in context(B=2, T=40))
+    rho = arrival_rewards(next_rewards, resets)
+    with torch.autocast(device, dtype=torch.bfloat16), torch.no_grad():
+        mu, std = belief.infer(states, rho, resets, actions)
+        cache = belief.start(2)
+        prev = torch.zeros_like(actions[:, 0])
+        steps = []
+        for t in range(40):
+            steps.append(belief.step(cache, states[:, t], rho[:, t], resets[:, t], prev))
+            prev = actions[:, t]
+    assert mu.dtype == torch.bfloat16  # autocast did run the model in bf16
+    mu_s = torch.stack([m for m, _ in steps], 1).float()
+    std_s = torch.stack([s for _, s in steps], 1).float()
+    assert torch.allclose(mu_s, mu.float(), atol=3e-2, rtol=2e-2)
+    assert torch.allclose(std_s, std.float(), atol=3e-2, rtol=2e-2)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available()
+                    or torch.cuda.get_device_capability() < (8, 0),
+                    reason="needs a CUDA GPU with flash attention (compute capability 8.0+)")
+def test_cuda_training_runs_on_flash_attention():
+    """The ELBO's attentions (causal, unmasked) take the fused flash kernel under bf16
+    autocast: with every other SDPA backend disabled, forward and backward still run."""
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+
+    torch.manual_seed(0)
+    belief = build_belief("craft", state_dim=S).cuda()  # the paper's sizes: head dim 64
+    states, next_rewards, resets, _ = (x.cuda() for x in context(B=4, T=200, episode=50))
+    with sdpa_kernel(SDPBackend.FLASH_ATTENTION), torch.autocast("cuda", dtype=torch.bfloat16):
+        losses = belief.elbo(dict(states=states, next_rewards=next_rewards, resets=resets))
+        losses["loss"].backward()
+    assert torch.isfinite(losses["loss"])
+    assert all(p.grad is not None for p in belief.parameters() if p.requires_grad)
