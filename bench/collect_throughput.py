@@ -5,13 +5,21 @@ The plain loop is what the simulator and the scripted policy cost alone (``env.s
 adds recording, staging and lerobot's writer, and runs the simulation in worker processes.
 Goals: ``--workers 1`` at least 0.9 of the plain loop, ``--workers 2`` at least 1.7 times it.
 
+``--backend ray`` instead times ``craft collect --backend ray`` against the local backend with
+the same ``--workers``, on a local Ray instance of ``--workers`` CPUs started first (as a
+cluster would be up already; its start is printed apart). Goal: at least 0.85 of the local
+backend. The Ray time includes its worker processes' start and imports (lerobot: the workers
+write the shards), as every new ``craft collect`` job pays it.
+
     .venv/bin/python bench/collect_throughput.py --variations 3 --episodes 3
+    .venv/bin/python bench/collect_throughput.py --backend ray --workers 2
 """
 
 from __future__ import annotations
 
 import argparse
 import shutil
+import statistics
 import tempfile
 import time
 import warnings
@@ -61,12 +69,13 @@ def parallel_plain_loops(tasks, episodes: int, max_steps: int, processes: int
     return frames, time.perf_counter() - start
 
 
-def timed_collect(out: Path, workers: int, args) -> tuple[int, float]:
+def timed_collect(out: Path, workers: int, args, backend: str = "local") -> tuple[int, float]:
     from pipelines.collect import CollectConfig, collect
 
     config = CollectConfig(out=out, benchmark=args.benchmark, split="all",
                            variations=args.variations, episodes_per_meta=args.episodes,
-                           max_steps=args.max_steps, workers=workers, seed=args.seed)
+                           max_steps=args.max_steps, workers=workers, seed=args.seed,
+                           backend=backend)
     start = time.perf_counter()
     result = collect(config, show_progress=False)
     return result.frames, time.perf_counter() - start
@@ -79,7 +88,15 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=3, help="episodes per meta-episode")
     parser.add_argument("--max-steps", type=int, default=500)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--backend", choices=("local", "ray"), default="local",
+                        help="ray: the ray backend against the local one (same --workers)")
+    parser.add_argument("--workers", type=int, default=2, help="--backend ray only")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="--backend ray: alternate local and ray this often")
     args = parser.parse_args()
+    if args.backend == "ray":
+        ray_against_local(args)
+        return
     from craft_data.benchmarks import load_benchmark
 
     tasks = load_benchmark(args.benchmark, "all", args.variations, args.seed)  # built once
@@ -103,6 +120,35 @@ def main() -> None:
         print(f"{name:28} {frames:>9,} {seconds:>8.1f} {rate:>9,.0f} {rate / base:>9.2f}")
     print("goals: --workers 1 >= 0.90 x plain, --workers 2 >= 1.70 x plain; the last row is "
           "what 2 processes can simulate here with nothing written")
+
+
+def ray_against_local(args) -> None:
+    """The same collection with both backends and the same worker count, alternated."""
+    import ray
+
+    start = time.perf_counter()
+    ray.init(num_cpus=args.workers, include_dashboard=False, logging_level="WARNING")
+    ray_start = time.perf_counter() - start
+    tmp = Path(tempfile.mkdtemp(prefix="craft-bench-"))
+    rates: dict[str, list[float]] = {"local": [], "ray": []}
+    try:
+        print(f"{'round':>5} {'backend':>8} {'frames':>9} {'seconds':>8} {'frames/s':>9}")
+        for r in range(args.rounds):
+            for backend in ("local", "ray"):
+                frames, seconds = timed_collect(tmp / f"{backend}-{r}", args.workers, args,
+                                                backend)
+                rates[backend].append(frames / seconds)
+                print(f"{r:>5} {backend:>8} {frames:>9,} {seconds:>8.1f} "
+                      f"{frames / seconds:>9,.0f}")
+    finally:
+        shutil.rmtree(tmp)
+        ray.shutdown()
+    local, remote = (statistics.median(rates[b]) for b in ("local", "ray"))
+    print(f"workload: {args.benchmark}, {args.variations} variations x {args.episodes} episodes "
+          f"x {args.max_steps} steps per task; --workers {args.workers}; Ray instance started "
+          f"in {ray_start:.1f} s (not counted)")
+    print(f"ray / local = {remote / local:.2f} (median frames/s over {args.rounds} round(s); "
+          "goal >= 0.85)")
 
 
 if __name__ == "__main__":

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from craft_data.lerobot_io import create_dataset, resume_dataset, save_episode_arrays
+from craft_data.shards import is_sharded, sharded_meta_episodes
 from craft_data.staging import STATE_DIR, staged_indices, staging_dir, staging_path
 
 SETTINGS_FILE = Path("meta/craft_collection.json")
@@ -49,6 +50,7 @@ class CollectionStatus:
     staged: int  # finished meta-episodes waiting in staging
     total: int
     settings: dict
+    backend: str = "local"  # "ray": a sharded collection (craft_data.shards)
 
 
 def read_settings(root: Path) -> dict | None:
@@ -68,6 +70,8 @@ def collection_status(root: Path) -> CollectionStatus | None:
     state = root / STATE_DIR
     if not state.exists():
         return CollectionStatus(True, total, 0, total, settings)
+    if is_sharded(root):  # finished shards wait to be merged: staged, in this report
+        return CollectionStatus(False, 0, sharded_meta_episodes(root), total, settings, "ray")
     commit = _latest_commit(state)
     committed = commit[0] if commit else 0
     staged = sum(1 for i in staged_indices(root) if i >= committed)

@@ -17,6 +17,9 @@ starts the next one with ``reset()``, so that the random state saved between met
     obs = venv.reset([Assignment(0, 3, seed=1), ...])   # or: chosen variations (evaluation)
     step = venv.step(actions)                # StepResult: next obs, reward, ends, success
     venv.close()
+
+``RayVectorEnv`` is the same with Ray actors for workers (on the nodes of a cluster); both
+transports serve the commands with one :class:`EnvServer`.
 """
 
 from __future__ import annotations
@@ -135,41 +138,61 @@ class WorkerError:
     traceback: str
 
 
+def _serve(envs: list[MetaEpisodeEnv], command: str, payload):
+    """The reply of ``envs`` to one command (``payload``: one item per environment)."""
+    if command == "reset":
+        assignments = payload or [None] * len(envs)
+        return [(e.reset(a), e.task, e.variation, e.goal)
+                for e, a in zip(envs, assignments, strict=True)]
+    if command == "step":
+        return [e.step(a) for e, a in zip(envs, payload, strict=True)]
+    if command == "get_rng":
+        return [e.rng.bit_generator.state for e in envs]
+    if command == "set_rng":
+        for e, state in zip(envs, payload, strict=True):
+            e.rng.bit_generator.state = state
+        return None
+    raise ValueError(f"unknown environment command {command!r}")
+
+
+class EnvServer:
+    """One worker's environments and the commands they answer, whatever carries the commands:
+    a pipe to a local process (:class:`MetaVectorEnv`) or a Ray actor (:class:`RayVectorEnv`)."""
+
+    def __init__(self, tasks: list[TaskVariations], indices: list[int], episodes_per_meta: int,
+                 max_steps: int, seed: int) -> None:
+        warnings.simplefilter("ignore", UserWarning)
+        self.envs = [MetaEpisodeEnv(tasks, i, episodes_per_meta, max_steps, seed)
+                     for i in indices]
+
+    def call(self, command: str, payload):
+        """The reply, or a :class:`WorkerError` that the caller raises."""
+        try:
+            return _serve(self.envs, command, payload)
+        except Exception:  # noqa: BLE001 - reported to the caller, which raises
+            return WorkerError(traceback.format_exc())
+
+
 def _worker(pipe, tasks, indices, episodes_per_meta, max_steps, seed) -> None:
-    warnings.simplefilter("ignore", UserWarning)
     try:
-        envs = [MetaEpisodeEnv(tasks, i, episodes_per_meta, max_steps, seed) for i in indices]
+        server = EnvServer(tasks, indices, episodes_per_meta, max_steps, seed)
         while True:
             try:
                 command, payload = pipe.recv()
             except (EOFError, KeyboardInterrupt):
                 break
-            try:
-                if not _serve(pipe, envs, command, payload):
-                    break
-            except Exception:  # noqa: BLE001 - reported to the parent, which raises
-                pipe.send(WorkerError(traceback.format_exc()))
+            if command == "close":
+                break
+            pipe.send(server.call(command, payload))
     finally:
         pipe.close()
 
 
-def _serve(pipe, envs: list[MetaEpisodeEnv], command: str, payload) -> bool:
-    """Answer one command; False: stop."""
-    if command == "reset":
-        assignments = payload or [None] * len(envs)
-        pipe.send([(e.reset(a), e.task, e.variation, e.goal)
-                   for e, a in zip(envs, assignments, strict=True)])
-    elif command == "step":
-        pipe.send([e.step(a) for e, a in zip(envs, payload, strict=True)])
-    elif command == "get_rng":
-        pipe.send([e.rng.bit_generator.state for e in envs])
-    elif command == "set_rng":
-        for e, state in zip(envs, payload, strict=True):
-            e.rng.bit_generator.state = state
-        pipe.send(None)
-    elif command == "close":
-        return False
-    return True
+def _raise_errors(replies: list) -> list:
+    for reply in replies:
+        if isinstance(reply, WorkerError):
+            raise RuntimeError(f"an environment worker failed:\n{reply.traceback}")
+    return replies
 
 
 class MetaVectorEnv:
@@ -185,27 +208,46 @@ class MetaVectorEnv:
         self.max_steps, self.episodes_per_meta = max_steps, episodes_per_meta
         workers = min(workers, num_envs)
         self._slices = [list(range(num_envs))[w::workers] for w in range(workers)]
-        context = mp.get_context("spawn")
-        self._pipes, self._procs = [], []
-        for indices in self._slices:
-            parent, child = context.Pipe()
-            proc = context.Process(target=_worker, daemon=True, args=(
-                child, list(tasks), indices, episodes_per_meta, max_steps, seed))
-            proc.start()
-            child.close()
-            self._pipes.append(parent)
-            self._procs.append(proc)
+        self._launch(list(tasks), episodes_per_meta, max_steps, seed)
         self.tasks = [""] * num_envs
         self.variations = np.zeros(num_envs, np.int64)
         self.goals = np.zeros((num_envs, 3), np.float32)  # privileged: records only
         self._task_sizes = [len(t.variations) for t in tasks]
 
-    def _recv_all(self) -> list:
-        replies = [pipe.recv() for pipe in self._pipes]
-        for reply in replies:
-            if isinstance(reply, WorkerError):
-                raise RuntimeError(f"an environment worker failed:\n{reply.traceback}")
-        return replies
+    # -- the transport: local processes over pipes (RayVectorEnv: actors) -------------------
+
+    def _launch(self, tasks: list[TaskVariations], episodes_per_meta: int, max_steps: int,
+                seed: int) -> None:
+        context = mp.get_context("spawn")
+        self._pipes, self._procs = [], []
+        for indices in self._slices:
+            parent, child = context.Pipe()
+            proc = context.Process(target=_worker, daemon=True, args=(
+                child, tasks, indices, episodes_per_meta, max_steps, seed))
+            proc.start()
+            child.close()
+            self._pipes.append(parent)
+            self._procs.append(proc)
+
+    def _request(self, command: str, payloads: list) -> list:
+        """Send ``command`` to every worker (``payloads``: one each), then gather the replies:
+        the workers run it at the same time."""
+        for pipe, payload in zip(self._pipes, payloads, strict=True):
+            pipe.send((command, payload))
+        return _raise_errors([pipe.recv() for pipe in self._pipes])
+
+    def close(self) -> None:
+        for pipe in self._pipes:
+            try:
+                pipe.send(("close", None))
+            except (BrokenPipeError, OSError):
+                pass
+        for proc in self._procs:
+            proc.join(timeout=5)
+            if proc.is_alive():
+                proc.kill()
+
+    # -- the environments -------------------------------------------------------------------
 
     def _gather(self, replies) -> list:
         out = [None] * self.num_envs
@@ -218,10 +260,9 @@ class MetaVectorEnv:
         """New meta-episodes: drawn at random, or one ``Assignment`` per environment."""
         if assignments is not None:
             self._check(assignments)
-        for pipe, indices in zip(self._pipes, self._slices, strict=True):
-            pipe.send(("reset", None if assignments is None
-                       else [assignments[i] for i in indices]))
-        items = self._gather(self._recv_all())
+        items = self._gather(self._request("reset", [
+            None if assignments is None else [assignments[i] for i in indices]
+            for indices in self._slices]))
         self.tasks = [t for _, t, _, _ in items]
         self.variations = np.array([v for _, _, v, _ in items])
         self.goals = np.stack([g for _, _, _, g in items])
@@ -239,9 +280,8 @@ class MetaVectorEnv:
 
     def step(self, actions: np.ndarray) -> StepResult:
         actions = np.asarray(actions, np.float32)
-        for pipe, indices in zip(self._pipes, self._slices, strict=True):
-            pipe.send(("step", actions[indices]))
-        items = self._gather(self._recv_all())
+        items = self._gather(self._request("step", [actions[indices]
+                                                    for indices in self._slices]))
         (obs, reward, success, episode_end, meta_end, final, tasks, variations,
          goals) = zip(*items, strict=True)
         self.tasks, self.variations = list(tasks), np.array(variations)
@@ -252,28 +292,46 @@ class MetaVectorEnv:
 
     def rng_states(self) -> list[dict]:
         """Each environment's random state, to resume its draws (between meta-episodes)."""
-        for pipe in self._pipes:
-            pipe.send(("get_rng", None))
-        return self._gather(self._recv_all())
+        return self._gather(self._request("get_rng", [None] * len(self._slices)))
 
     def set_rng_states(self, states: list[dict]) -> None:
-        for pipe, indices in zip(self._pipes, self._slices, strict=True):
-            pipe.send(("set_rng", [states[i] for i in indices]))
-        self._recv_all()
-
-    def close(self) -> None:
-        for pipe in self._pipes:
-            try:
-                pipe.send(("close", None))
-            except (BrokenPipeError, OSError):
-                pass
-        for proc in self._procs:
-            proc.join(timeout=5)
-            if proc.is_alive():
-                proc.kill()
+        self._request("set_rng", [[states[i] for i in indices] for indices in self._slices])
 
     def __enter__(self) -> MetaVectorEnv:
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class RayVectorEnv(MetaVectorEnv):
+    """:class:`MetaVectorEnv` whose workers are Ray actors, spread over the nodes of the cluster
+    this process is connected to (``pipelines.cluster.init_ray``), several environments each;
+    the caller (the learner, the belief) stays where it is. The same draws as the local
+    transport. Ray is imported here only, when one is built."""
+
+    def _launch(self, tasks: list[TaskVariations], episodes_per_meta: int, max_steps: int,
+                seed: int) -> None:
+        import ray
+
+        self._ray = ray
+        # Ray's default actor resources (a CPU to be placed, none held): the training and the
+        # evaluation environments of one run can live side by side on a small instance.
+        server = ray.remote(EnvServer).options(scheduling_strategy="SPREAD", max_restarts=0)
+        tasks_ref = ray.put(tasks)
+        self._actors = [server.remote(tasks_ref, indices, episodes_per_meta, max_steps, seed)
+                        for indices in self._slices]
+
+    def _request(self, command: str, payloads: list) -> list:
+        refs = [actor.call.remote(command, payload)
+                for actor, payload in zip(self._actors, payloads, strict=True)]
+        try:
+            replies = self._ray.get(refs)
+        except self._ray.exceptions.RayActorError as e:
+            raise RuntimeError(f"an environment worker failed:\n{e}") from None
+        return _raise_errors(replies)
+
+    def close(self) -> None:
+        for actor in self._actors:
+            self._ray.kill(actor)
+        self._actors = []

@@ -4,6 +4,12 @@ Workers (separate processes) simulate meta-episodes and stage them; this process
 to the dataset in canonical order (task, variation, meta-episode), so the frames depend only on
 the settings and the seed, never on ``workers``. See ``craft_data.collection_store`` for how a
 killed collection resumes.
+
+``backend="ray"``: the meta-episodes are cut into shards of consecutive ones, each a Ray task
+that writes a finished LeRobot dataset on its worker and sends its files back; the shards are
+kept as they arrive and merged with lerobot's aggregation into the dataset a local run gives
+(``craft_data.shards``). Ray re-runs a shard whose worker died; a killed driver resumes with the
+shards it has.
 """
 
 from __future__ import annotations
@@ -25,20 +31,38 @@ from craft_data.benchmarks import (
     validate_benchmark,
 )
 from craft_data.collection_store import (
+    SETTINGS_FILE,
     CollectionError,
     CollectionStore,
     collection_status,
     read_settings,
 )
-from craft_data.lerobot_io import collection_features, silence_lerobot_logging
+from craft_data.lerobot_io import (
+    collection_features,
+    create_dataset,
+    save_episode_arrays,
+    silence_lerobot_logging,
+)
 from craft_data.rollout import (
     ACTION_DIM,
     POLICIES,
     STATE_DIM,
     MetaEpisodeSpec,
+    run_meta_episode,
     simulate_and_stage,
 )
+from craft_data.shards import (
+    create_sharded,
+    finished_shards,
+    merge_shards,
+    missing_ranges,
+    pack_dataset,
+    plan_shards,
+    shard_build_dir,
+    write_shard,
+)
 from craft_data.staging import load_staged
+from pipelines.cluster import check_backend, init_ray
 from pipelines.progress import FrameProgress
 
 # Settings that decide a collection's content; a resume must match them exactly.
@@ -63,6 +87,8 @@ class CollectConfig:
     resume: bool = False
     commit_every_frames: int = 100_000  # how much written work a kill can cost (never re-run)
     repo_id: str = field(default="")
+    backend: str = "local"  # local (worker processes) or ray (shards as Ray tasks)
+    ray_address: str | None = None  # ray: auto, HOST:PORT, or None (a local instance)
 
     def __post_init__(self) -> None:
         self.out = Path(self.out)
@@ -88,6 +114,7 @@ class CollectConfig:
             raise ValueError(f"--noise values must be finite and >= 0, got {list(self.noise)}")
         if self.policy not in POLICIES:
             raise ValueError(f"unknown --policy {self.policy!r}; valid: {', '.join(POLICIES)}")
+        check_backend(self.backend, self.ray_address)
         if not self.repo_id:
             self.repo_id = f"local/{self.out.name}"
 
@@ -109,6 +136,13 @@ class CollectConfig:
         if not self.record_actions:
             flags += " --no-actions"
         return flags
+
+    def backend_flags(self) -> str:
+        """What a resume must add to :meth:`flags`: a collection continues on its backend."""
+        if self.backend == "local":
+            return ""
+        return " --backend ray" + (f" --ray-address {self.ray_address}"
+                                   if self.ray_address else "")
 
 
 @dataclass(frozen=True)
@@ -185,6 +219,14 @@ def open_store(config: CollectConfig, tasks: list[TaskVariations]) -> Collection
         features = collection_features(STATE_DIM, ACTION_DIM, config.record_actions)
         return CollectionStore.create(config.out, config.repo_id, features, settings,
                                       config.commit_every_frames)
+    if check_existing(config, settings):
+        return None
+    return CollectionStore.recover(config.out, config.repo_id, config.commit_every_frames)
+
+
+def check_existing(config: CollectConfig, settings: dict) -> bool:
+    """Refuse an existing OUT that is another collection, one not asked to ``--resume``, or
+    one started on the other backend; True: it is already complete."""
     existing = read_settings(config.out)
     if existing is None:
         raise CollectionError(f"{config.out} exists and is not a craft collection; "
@@ -196,15 +238,21 @@ def open_store(config: CollectConfig, tasks: list[TaskVariations]) -> Collection
     if differing:
         shown = ", ".join(f"{k} {existing.get(k)!r} (asked {settings[k]!r})" for k in differing)
         raise CollectionError(f"{config.out} was collected with other settings: {shown}")
-    if collection_status(config.out).complete:
-        return None
-    return CollectionStore.recover(config.out, config.repo_id, config.commit_every_frames)
+    status = collection_status(config.out)
+    if status.complete:
+        return True
+    if status.backend != config.backend:
+        raise CollectionError(f"{config.out} was started with --backend {status.backend}; "
+                              f"resume it with --backend {status.backend}")
+    return False
 
 
 def collect(config: CollectConfig, show_progress: bool = True) -> CollectResult:
     """Run (or resume) a collection; return what this call wrote."""
     silence_lerobot_logging()
     tasks = load_tasks(config)
+    if config.backend == "ray":
+        return collect_on_ray(config, tasks, show_progress)
     store = open_store(config, tasks)
     if store is None:
         return CollectResult(config.out, 0, 0, 0.0)
@@ -238,3 +286,75 @@ def collect(config: CollectConfig, show_progress: bool = True) -> CollectResult:
     seconds = time.perf_counter() - start
     written = len(specs) - first
     return CollectResult(config.out, written, written * frames_per_meta, seconds)
+
+
+# -- --backend ray: shards as Ray tasks ---------------------------------------------------------
+
+SHARD_RETRIES = 3  # a shard lost with its worker (killed, node gone) runs again, this often
+SHARDS_PER_WORKER = 2  # a shard costs ~0.5 s to merge; 2 per worker keep them finishing together
+
+
+def shard_count(config: CollectConfig, remaining: int) -> int:
+    """How many shards the remaining meta-episodes make: none of much more than ``--commit-every``
+    frames (a shard is what a kill can cost, as a commit is locally), and a few per worker."""
+    frames = remaining * config.episodes_per_meta * config.max_steps
+    return max(-(-frames // config.commit_every_frames), SHARDS_PER_WORKER * config.workers)
+
+
+def collect_shard(specs: list[MetaEpisodeSpec], record_actions: bool,
+                  repo_id: str) -> dict[str, bytes]:
+    """Ray task: ``specs`` (consecutive meta-episodes) as a finished LeRobot dataset, built in
+    a temporary directory of the worker's machine and returned as its files' bytes."""
+    silence_lerobot_logging()
+    with shard_build_dir() as tmp:
+        root = tmp / "shard"
+        dataset = create_dataset(root, repo_id,
+                                 collection_features(STATE_DIM, ACTION_DIM, record_actions))
+        for spec in specs:
+            for columns in _split_episodes(spec, run_meta_episode(spec), record_actions):
+                save_episode_arrays(dataset, spec.task_name, columns)
+        dataset.finalize()
+        return pack_dataset(root)
+
+
+def collect_on_ray(config: CollectConfig, tasks: list[TaskVariations],
+                   show_progress: bool) -> CollectResult:
+    """Run (or resume) the collection as shards on Ray; the shards already finished on disk are
+    not run again. At most ``workers`` shards run at a time."""
+    settings = collection_settings(config, tasks)
+    if config.out.exists() and check_existing(config, settings):
+        return CollectResult(config.out, 0, 0, 0.0)
+    specs = meta_episode_specs(config, tasks)
+    frames_per_meta = config.episodes_per_meta * config.max_steps
+    gaps = missing_ranges(finished_shards(config.out), len(specs))
+    remaining = sum(end - start for start, end in gaps)
+    queue = plan_shards(gaps, shard_count(config, remaining))
+    start = time.perf_counter()
+    ray = init_ray(config.ray_address) if queue else None  # refused before OUT is written
+    if not config.out.exists():
+        create_sharded(config.out, config.repo_id,
+                       collection_features(STATE_DIM, ACTION_DIM, config.record_actions),
+                       SETTINGS_FILE, settings)
+    if queue:
+        run_shard = ray.remote(num_cpus=1, max_retries=SHARD_RETRIES)(collect_shard)
+        with FrameProgress(
+            total_frames=len(specs) * frames_per_meta,
+            done_frames=(len(specs) - remaining) * frames_per_meta,
+            episodes_per_item=config.episodes_per_meta, enabled=show_progress,
+            description="collect",
+        ) as progress:
+            pending: dict = {}
+            while queue or pending:
+                while queue and len(pending) < config.workers:
+                    first, end = queue.pop(0)
+                    ref = run_shard.remote(specs[first:end], config.record_actions,
+                                           config.repo_id)
+                    pending[ref] = (first, end)
+                (ref,), _ = ray.wait(list(pending), num_returns=1)
+                first, end = pending.pop(ref)
+                write_shard(config.out, first, end, ray.get(ref))
+                for _ in range(first, end):
+                    progress.advance(frames_per_meta)
+    merge_shards(config.out, config.repo_id, len(specs))
+    return CollectResult(config.out, remaining, remaining * frames_per_meta,
+                         time.perf_counter() - start)

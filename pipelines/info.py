@@ -24,7 +24,8 @@ def dataset_info(dataset: str | Path) -> dict:
             "complete": False, "path": str(root),
             "meta_episodes_committed": status.committed, "meta_episodes_staged": status.staged,
             "meta_episodes_total": status.total,
-            "resume": f"craft collect {root} {status.settings['collect_flags']} --resume",
+            "resume": f"craft collect {root} {status.settings['collect_flags']} --resume"
+                      + (" --backend ray" if status.backend == "ray" else ""),
         }
     info = read_info(root)
     features = info["features"]
