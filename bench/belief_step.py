@@ -1,11 +1,13 @@
 """Cost of one incremental belief `step` against a full `infer` of the same context.
 
-    python bench/belief_step.py --context 5000 --batch 1 10
+    python bench/belief_step.py --context 5000 --batch 1 10 [--kv-dtype float32 bfloat16]
 
 For each batch size: fill a cache with context-1 steps, then time step number `context` (on a
 copy of the filled cache, so every repeat sees the same 4,999 cached tokens) and a full `infer`
-over all `context` frames, check that both give the same beliefs, and print the ratio. Default
-model sizes are the paper's (CRAFT: d 256, 1 block, 4 heads, FFN 512).
+over all `context` frames, check that both give the same beliefs, and print the ratio. Each
+`--kv-dtype` is the dtype of the step's cached keys and values (`BeliefModel.start`); its rows
+show the step's cost and its largest difference from the float32 `infer`. Default model sizes
+are the paper's (CRAFT: d 256, 1 block, 4 heads, FFN 512).
 """
 
 from __future__ import annotations
@@ -39,7 +41,8 @@ def timed(fn, device: torch.device, repeats: int) -> float:
 
 
 def bench(model: str, context: int, batch: int, device: torch.device, repeats: int,
-          state_dim: int, action_dim: int, episode: int) -> dict:
+          state_dim: int, action_dim: int, episode: int,
+          kv_dtype: torch.dtype | None = None) -> dict:
     torch.manual_seed(0)
     belief = build_belief(model, state_dim, action_dim,
                           max_context_len=max(context, 10_000)).to(device).eval()
@@ -53,7 +56,7 @@ def bench(model: str, context: int, batch: int, device: torch.device, repeats: i
         infer_s = timed(lambda: belief.infer(states, rho, resets, actions), device, repeats)
         mu_full, std_full = belief.infer(states, rho, resets, actions)
 
-    cache = belief.start(batch)
+    cache = belief.start(batch, kv_dtype=kv_dtype)
     prev = torch.zeros(batch, action_dim, device=device)
     step_mu = []
     sync(device)
@@ -94,6 +97,8 @@ def main() -> None:
     parser.add_argument("--state-dim", type=int, default=39)
     parser.add_argument("--action-dim", type=int, default=4)
     parser.add_argument("--episode", type=int, default=500, help="frames per episode")
+    parser.add_argument("--kv-dtype", nargs="+", default=["float32"],
+                        choices=["float32", "bfloat16"], help="dtype of the step's cache")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch CPU threads (default: torch's choice); small per-step ops "
                              "suffer badly from oversubscribed cores")
@@ -103,13 +108,15 @@ def main() -> None:
     device = torch.device(args.device)
     print(f"{args.model}, context {args.context}, device {device}, "
           f"torch {torch.__version__}, {torch.get_num_threads()} threads")
-    print(f"{'batch':>5} {'infer ms':>10} {'step ms':>9} {'ratio':>8} {'prefill s':>10} "
-          f"{'max |diff|':>11}")
+    print(f"{'kv':>8} {'batch':>5} {'infer ms':>10} {'step ms':>9} {'ratio':>8} "
+          f"{'prefill s':>10} {'max |diff|':>11}")
     for batch in args.batch:
-        r = bench(args.model, args.context, batch, device, args.repeats, args.state_dim,
-                  args.action_dim, args.episode)
-        print(f"{r['batch']:>5} {r['infer_s'] * 1e3:>10.1f} {r['step_s'] * 1e3:>9.2f} "
-              f"{r['ratio']:>7.0f}x {r['prefill_s']:>10.1f} {r['max_abs_diff']:>11.2e}")
+        for kv in args.kv_dtype:
+            r = bench(args.model, args.context, batch, device, args.repeats, args.state_dim,
+                      args.action_dim, args.episode, getattr(torch, kv))
+            print(f"{kv:>8} {r['batch']:>5} {r['infer_s'] * 1e3:>10.1f} "
+                  f"{r['step_s'] * 1e3:>9.2f} {r['ratio']:>7.0f}x {r['prefill_s']:>10.1f} "
+                  f"{r['max_abs_diff']:>11.2e}")
 
 
 if __name__ == "__main__":

@@ -7,7 +7,9 @@ n_H x 500 steps, 2 environment processes):
 
   none         ``craft finetune --belief none`` (plain PPO, obs and return normalisation)
   craft        ``--belief craft --belief-mode frozen`` (the paper's sizes; the cost of a belief
-               does not depend on its weights, so a freshly built one stands in)
+               does not depend on its weights, so a freshly built one stands in), its step
+               cache in bfloat16 (the default)
+  craft-fp32   the same with ``--belief-kv-dtype float32``
   none+exp     ``--belief none`` writing RUN/experience/ as well (what the dataset costs)
   sb3          stable-baselines3's PPO (the same PPO settings and network, VecNormalize for the
                same normalisation, the same truncation bootstrapping) on an adapter of the same
@@ -30,7 +32,8 @@ import numpy as np
 import torch
 
 
-def ours(out: Path, belief: str, args, experience: bool = False) -> float:
+def ours(out: Path, belief: str, args, experience: bool = False,
+         kv_dtype: str = "bfloat16") -> float:
     from craft_model import build_belief, save_belief
     from pipelines.finetune import FinetuneConfig, finetune
 
@@ -44,6 +47,7 @@ def ours(out: Path, belief: str, args, experience: bool = False) -> float:
         out=out, belief=belief, belief_init=init, belief_mode=mode, benchmark="ML10",
         frames=args.updates * steps, num_envs=args.num_envs,
         episodes_per_meta=args.episodes_per_meta, workers=2, experience=experience,
+        belief_kv_dtype=kv_dtype,
         checkpoint_every=args.updates, show_progress=False))
     records = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     seconds = sum(r["rollout_s"] + r["elbo_s"] + r["ppo_s"] + r["io_s"] for r in records)
@@ -135,6 +139,7 @@ def main() -> None:
         rate = {
             "none": ours(Path(tmp) / "none", "none", args),
             "craft": ours(Path(tmp) / "craft", "craft", args),
+            "craft-fp32": ours(Path(tmp) / "craft-fp32", "craft", args, kv_dtype="float32"),
             "none+exp": ours(Path(tmp) / "none-exp", "none", args, experience=True),
         }
     sb3_default, sb3_one = sb3(args, None), sb3(args, 1)
@@ -145,6 +150,7 @@ def main() -> None:
           f"with 1 thread {sb3_one:,.0f} frames/s)")
     print(f"none / sb3      {rate['none'] / rate['sb3']:.2f}  (goal >= 1.2)")
     print(f"craft / none    {rate['craft'] / rate['none']:.2f}  (goal >= 0.75)")
+    print(f"craft-fp32 / none {rate['craft-fp32'] / rate['none']:.2f}  (the float32 cache)")
     print(f"none+exp / none {rate['none+exp'] / rate['none']:.2f}  (the experience dataset)")
 
 

@@ -192,7 +192,7 @@ class BeliefModel(nn.Module):
         outputs 1..T-1."""
         raise NotImplementedError
 
-    def _new_cache(self, batch_size: int) -> BeliefCache:
+    def _new_cache(self, batch_size: int, kv_dtype: torch.dtype | None) -> BeliefCache:
         raise NotImplementedError
 
     def _step(self, cache: BeliefCache, state: Tensor, reward_token: Tensor,
@@ -271,11 +271,17 @@ class BeliefModel(nn.Module):
         s, tokens, prev_a = self._tokens(states, arrival_rewards, resets, actions)
         return self._prior_first(self._encode(s, tokens, prev_a))
 
-    def start(self, batch_size: int) -> BeliefCache:
-        """A fresh cache of `batch_size` empty contexts, on the model's device."""
+    def start(self, batch_size: int, kv_dtype: torch.dtype | None = None) -> BeliefCache:
+        """A fresh cache of `batch_size` empty contexts, on the model's device.
+
+        `kv_dtype` stores an attention model's cached keys and values, and computes its step
+        attention, in that dtype (default: the model's). torch.bfloat16 halves what a step
+        reads, the cost of long contexts (bench/belief_step.py), at bf16 precision. Recurrent
+        models cache no keys or values and keep their state in the model's dtype.
+        """
         if batch_size <= 0:
             raise ValueError(f"batch_size must be positive, got {batch_size}")
-        return self._new_cache(batch_size)
+        return self._new_cache(batch_size, kv_dtype)
 
     @torch.no_grad()
     def step(self, cache: BeliefCache, state: Tensor, arrival_reward: Tensor, reset: Tensor,

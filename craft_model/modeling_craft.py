@@ -85,6 +85,7 @@ class RotaryAttention(nn.Module):
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal,
                                            dropout_p=self.dropout if self.training else 0.0)
         B, H, T, hd = y.shape
+        y = y.to(self.proj.weight.dtype)  # a step's bf16 cache gives bf16 heads
         return self.resid_dropout(self.proj(y.transpose(1, 2).reshape(B, T, H * hd)))
 
 
@@ -238,7 +239,7 @@ class CraftBelief(BeliefModel):
             h = block(h, u_s[:, :-1], u_r[:, :-1], self.rope)
         return self.head(self.ln_belief(h))  # (B, T-1, 2L)
 
-    def _new_cache(self, batch_size: int) -> CraftCache:
+    def _new_cache(self, batch_size: int, kv_dtype: torch.dtype | None) -> CraftCache:
         cfg = self.config
         shape = (batch_size, cfg.n_heads, min(CACHE_CHUNK, cfg.max_context_len),
                  cfg.d_model // cfg.n_heads)
@@ -247,7 +248,7 @@ class CraftBelief(BeliefModel):
                  for i in range(cfg.n_blocks) for kv in ("k", "v")]
         return CraftCache(
             lengths=torch.zeros(batch_size, dtype=torch.long, device=weight.device),
-            buffers={n: weight.new_zeros(shape) for n in names},
+            buffers={n: weight.new_zeros(shape, dtype=kv_dtype) for n in names},
         )
 
     def _grow(self, cache: CraftCache, needed: int) -> None:

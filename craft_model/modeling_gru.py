@@ -70,7 +70,7 @@ class GRUBelief(BeliefModel):
         out, _ = self.gru(self.drop(self._embed(states, prev_tokens, prev_actions)))
         return self.head(out[:, 1:])  # (B, T-1, 2L)
 
-    def _new_cache(self, batch_size: int) -> GRUCache:
+    def _new_cache(self, batch_size: int, kv_dtype: torch.dtype | None) -> GRUCache:
         weight = self.head.weight
         return GRUCache(
             lengths=torch.zeros(batch_size, dtype=torch.long, device=weight.device),

@@ -79,6 +79,24 @@ def test_per_row_clear_matches_infer_on_split_contexts(name):
     assert torch.equal(mu_s[0, 250], torch.zeros(5))
 
 
+@pytest.mark.parametrize("name", ["craft", "gru"])
+def test_bfloat16_cache_stays_within_bf16_tolerance_of_infer(name):
+    """A bf16 key/value cache (the rollouts' default) changes CRAFT's beliefs by bf16 rounding
+    only; a recurrent model has no keys or values and ignores it."""
+    belief = tiny(name)
+    states, rho, resets, actions = meta_episode(B=3, T=400, seed=2)
+    mu, std = belief.infer(states, rho, resets, actions)
+    cache = belief.start(3, kv_dtype=torch.bfloat16)
+    mu_s, std_s = run_steps(belief, cache, states, rho, resets, actions)
+    assert mu_s.dtype == torch.float32
+    error = max((mu_s - mu).abs().max().item(), (std_s - std).abs().max().item())
+    if name == "craft":
+        assert all(b.dtype == torch.bfloat16 for b in cache.buffers.values())
+        assert 0 < error < 2e-2  # rounded, but only by bf16's 8-bit mantissa
+    else:
+        assert error < 1e-5
+
+
 def test_step_rejects_wrong_shapes():
     belief = tiny("craft")
     cache = belief.start(2)
