@@ -38,8 +38,28 @@ def parse_floats(text: str, option: str) -> tuple[float, ...]:
         fail(f"{option} takes comma-separated numbers, got {text!r}")
 
 
+CONFIG_HELP = ("TOML file of these options (its [{0}] table, as in configs/paper_ml10.toml); "
+               "flags given override it.")
+
+
+def given_options(ctx: typer.Context, config_file: Path | None, values: dict,
+                  params: dict[str, str] | None = None) -> dict:
+    """The options to lay over a ``--config`` file: with a file, only the flags given on the
+    command line (a default must not override the file); without one, all of them. ``params``
+    names the CLI parameter of a config field where the two differ."""
+    from click.core import ParameterSource
+
+    if config_file is None:
+        return dict(values)
+    params = params or {}
+    return {k: v for k, v in values.items()
+            if ctx.get_parameter_source(params.get(k, k)) in (ParameterSource.COMMANDLINE,
+                                                               ParameterSource.ENVIRONMENT)}
+
+
 @app.command()
 def collect(
+    ctx: typer.Context,
     out: Annotated[Path, typer.Argument(help="Output directory (a new LeRobot dataset).")],
     benchmark: Annotated[str, typer.Option(
         help="ML10, ML45, MT50, a task name such as reach-v3 (ML1), or task names joined by ','."
@@ -61,23 +81,35 @@ def collect(
     resume: Annotated[bool, typer.Option(help="Continue an interrupted collection.")] = False,
     commit_every: Annotated[int, typer.Option(
         help="Frames between durable commits (what a kill costs in re-writing).")] = 100_000,
+    backend: Annotated[str, typer.Option(
+        help="local (worker processes) or ray (shards of meta-episodes as Ray tasks).")] =
+        "local",
+    ray_address: Annotated[str | None, typer.Option(
+        help="With --backend ray: auto or HOST:PORT of a cluster (default: a local instance)."
+    )] = None,
+    config: Annotated[Path | None, typer.Option(help=CONFIG_HELP.format("collect"))] = None,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
     """Run MetaWorld's scripted policies and store action-free meta-episodes as LeRobot data."""
     from pipelines.collect import CollectConfig
     from pipelines.collect import collect as run_collect
+    from pipelines.config_file import merge_options
 
-    config = run_or_fail(lambda: CollectConfig(
+    values = dict(
         out=out, benchmark=benchmark, split=split, variations=variations,
         meta_episodes=meta_episodes, episodes_per_meta=episodes_per_meta, max_steps=max_steps,
         noise=parse_floats(noise, "--noise"), policy=policy, record_actions=actions,
         workers=workers, seed=seed, resume=resume, commit_every_frames=commit_every,
-    ))
+        backend=backend, ray_address=ray_address)
+    given = given_options(ctx, config, values, {"record_actions": "actions",
+                                                 "commit_every_frames": "commit_every"})
+    file_config = config
+    config = run_or_fail(lambda: merge_options("collect", CollectConfig, given, file_config))
     try:
         result = run_or_fail(lambda: run_collect(config, show_progress=not quiet))
     except KeyboardInterrupt:
-        typer.echo(f"interrupted; resume with: craft collect {out} {config.flags()} --resume",
-                   err=True)
+        typer.echo(f"interrupted; resume with: craft collect {out} {config.flags()} --resume"
+                   f"{config.backend_flags()}", err=True)
         raise typer.Exit(130) from None
     if result.meta_episodes == 0:
         typer.echo(f"{out} is already complete")
@@ -132,16 +164,20 @@ def parse_overrides(items: list[str], option: str = "--model") -> dict:
 
 @app.command()
 def pretrain(
+    ctx: typer.Context,
     datasets: Annotated[list[str], typer.Argument(
         help="LeRobot datasets: local directories or hub repo ids (mixed).")],
-    out: Annotated[Path, typer.Option(help="Run directory.")],
+    out: Annotated[Path | None, typer.Option(help="Run directory.")] = None,
     belief: Annotated[str, typer.Option(help="craft, craft-sd, gru or varibad.")] = "craft",
     steps: Annotated[int, typer.Option(help="Optimiser updates.")] = 2000,
-    batch_size: Annotated[int, typer.Option(help="Contexts per update.")] = 10,
+    batch_size: Annotated[int, typer.Option(
+        help="Contexts per update (per process under torchrun).")] = 10,
     context_len: Annotated[int | None, typer.Option(
         help="Tokens per training window (default: a whole meta-episode).")] = None,
     lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-3,
-    device: Annotated[str, typer.Option(help="auto, cpu or cuda[:N].")] = "auto",
+    device: Annotated[str, typer.Option(
+        help="auto, cpu or cuda[:N] (under torchrun: cuda, each process its LOCAL_RANK's "
+             "GPU).")] = "auto",
     val_fraction: Annotated[float, typer.Option(
         help="Share of task variations held out for validation.")] = 0.1,
     seed: Annotated[int, typer.Option()] = 0,
@@ -156,25 +192,38 @@ def pretrain(
     checkpoint_every: Annotated[int, typer.Option(help="Steps between checkpoints.")] = 500,
     model: Annotated[list[str] | None, typer.Option(
         help="Belief config override KEY=VALUE (repeatable), e.g. d_model=128.")] = None,
+    config: Annotated[Path | None, typer.Option(help=CONFIG_HELP.format("pretrain"))] = None,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
     """Pretrain a belief model offline on action-free LeRobot data (the ELBO of the paper)."""
+    from pipelines.config_file import merge_options
     from pipelines.pretrain import PretrainConfig
     from pipelines.pretrain import pretrain as run_pretrain
 
-    config = run_or_fail(lambda: PretrainConfig(
+    values = dict(
         datasets=datasets, out=out, belief=belief, steps=steps, batch_size=batch_size,
         context_len=context_len, lr=lr, device=device, val_fraction=val_fraction, seed=seed,
         resume=resume, state_key=state_key, reward_key=reward_key, decode=decode,
         log_every=log_every, checkpoint_every=checkpoint_every,
-        model=parse_overrides(model or []), show_progress=not quiet))
+        model=parse_overrides(model or []))
+    if out is None and config is None:
+        fail("pretrain needs --out RUN")
+    given = given_options(ctx, config, values)
+    file_config = config
+    config = run_or_fail(lambda: merge_options("pretrain", PretrainConfig, given, file_config,
+                                               nested=("model",)))
+    config.show_progress = not quiet
     run = run_or_fail(lambda: run_pretrain(config))
-    typer.echo(f"run in {run}: checkpoints/last, metrics.jsonl, eval.json")
+    from pipelines.distributed import is_main_process
+
+    if is_main_process():  # under torchrun, rank 0 speaks for all
+        typer.echo(f"run in {run}: checkpoints/last, metrics.jsonl, eval.json")
 
 
 @app.command()
 def probe(
-    run: Annotated[str, typer.Argument(help="A pretraining run or checkpoint directory.")],
+    run: Annotated[str, typer.Argument(
+        help="A pretraining run or checkpoint directory, or a hub model id.")],
     dataset: Annotated[str, typer.Argument(help="A local dataset directory or hub repo id.")],
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
     state_key: Annotated[str, typer.Option(help="Column holding the state.")] =
@@ -215,8 +264,17 @@ def finetune(
         10,
     max_steps: Annotated[int, typer.Option(help="H: steps per episode.")] = 500,
     workers: Annotated[int, typer.Option(help="Environment processes (0: one per core).")] = 0,
+    backend: Annotated[str, typer.Option(
+        help="Environment workers: local processes, or ray actors (the learner stays here).")] =
+        "local",
+    ray_address: Annotated[str | None, typer.Option(
+        help="With --backend ray: auto or HOST:PORT of a cluster (default: a local instance)."
+    )] = None,
     seed: Annotated[int, typer.Option()] = 0,
     device: Annotated[str, typer.Option(help="auto, cpu or cuda[:N].")] = "auto",
+    belief_kv_dtype: Annotated[str, typer.Option(
+        help="bfloat16 or float32: the keys and values the belief step caches (bfloat16 "
+             "about halves a CRAFT step's cost on long contexts).")] = "bfloat16",
     eval_every: Annotated[int, typer.Option(
         help="Updates between evaluations on train and test tasks (0: none).")] = 0,
     eval_variations: Annotated[int, typer.Option(
@@ -233,33 +291,28 @@ def finetune(
         help="Online ELBO setting KEY=VALUE (repeatable), e.g. updates=5.")] = None,
     model: Annotated[list[str] | None, typer.Option(
         help="Belief config override KEY=VALUE for a scratch belief (repeatable).")] = None,
-    config: Annotated[Path | None, typer.Option(
-        help="TOML file of these options ([finetune] table); flags given override it.")] =
-        None,
+    config: Annotated[Path | None, typer.Option(help=CONFIG_HELP.format("finetune"))] = None,
     resume: Annotated[bool, typer.Option(help="Continue from the last checkpoint.")] = False,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
     """Meta-train a PPO agent on ML-10 meta-episodes with a belief (frozen, finetuned or
     from scratch); the belief never receives a policy gradient."""
-    from click.core import ParameterSource
-
     from pipelines.finetune import config_from
     from pipelines.finetune import finetune as run_finetune
 
     values = dict(out=out, belief=belief, belief_init=belief_init, belief_mode=belief_mode,
                   benchmark=benchmark, variations=variations, frames=frames, num_envs=num_envs,
                   episodes_per_meta=episodes_per_meta, max_steps=max_steps, workers=workers,
-                  seed=seed, device=device, eval_every=eval_every,
+                  backend=backend, ray_address=ray_address,
+                  seed=seed, device=device, belief_kv_dtype=belief_kv_dtype,
+                  eval_every=eval_every,
                   eval_variations=eval_variations,
                   checkpoint_every=checkpoint_every, experience=experience,
                   normalize_rewards=normalize_rewards,
                   ppo=parse_overrides(ppo or [], "--ppo"),
                   elbo=parse_overrides(elbo or [], "--elbo"),
                   model=parse_overrides(model or [], "--model"), resume=resume)
-    # with --config, a flag counts only where it was given; otherwise every default applies
-    given = {k: v for k, v in values.items()
-             if config is None or ctx.get_parameter_source(k) in (
-                 ParameterSource.COMMANDLINE, ParameterSource.ENVIRONMENT)}
+    given = given_options(ctx, config, values)
     settings = run_or_fail(lambda: config_from(given, config))
     settings.show_progress = not quiet
     try:
@@ -322,6 +375,7 @@ def compare(
 
 @app.command()
 def evaluate(
+    ctx: typer.Context,
     run: Annotated[Path | None, typer.Argument(
         help="A craft finetune run directory (left out with --agent scripted|random).")] = None,
     out: Annotated[Path | None, typer.Option(help="REPORT_DIR, new or empty.")] = None,
@@ -347,24 +401,39 @@ def evaluate(
         None,
     num_envs: Annotated[int, typer.Option(help="Meta-episodes played at once.")] = 10,
     workers: Annotated[int, typer.Option(help="Environment processes (0: one per core).")] = 0,
+    backend: Annotated[str, typer.Option(
+        help="Environment workers: local processes, or ray actors (the learner stays here).")] =
+        "local",
+    ray_address: Annotated[str | None, typer.Option(
+        help="With --backend ray: auto or HOST:PORT of a cluster (default: a local instance)."
+    )] = None,
     device: Annotated[str, typer.Option(help="auto, cpu or cuda[:N].")] = "auto",
+    belief_kv_dtype: Annotated[str, typer.Option(
+        help="bfloat16 or float32: the keys and values the belief step caches (bfloat16 "
+             "about halves a CRAFT step's cost on long contexts).")] = "bfloat16",
+    config: Annotated[Path | None, typer.Option(help=CONFIG_HELP.format("evaluate"))] = None,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
     """Score a run (or a reference agent) per task and split: the paper's return and success
     tables, in REPORT_DIR/report.json and report.md."""
+    from pipelines.config_file import merge_options
     from pipelines.evaluate import EvaluateConfig
     from pipelines.evaluate import evaluate as run_evaluate
 
     if out is None:
         fail("evaluate needs --out REPORT_DIR")
-    agent_name = agent
-    config = run_or_fail(lambda: EvaluateConfig(
-        out=out, run=run, agent=agent_name, benchmark=benchmark, split=split,
+    values = dict(
+        out=out, run=run, agent=agent, benchmark=benchmark, split=split,
         variations=variations, episodes_per_meta=episodes_per_meta, max_steps=max_steps,
         benchmark_seed=benchmark_seed, seed=seed, num_envs=num_envs, workers=workers,
-        device=device, official=official,
-        official_scale=parse_overrides(official_scale or [], "--official-scale"),
-        show_progress=not quiet))
+        backend=backend, ray_address=ray_address, device=device,
+        belief_kv_dtype=belief_kv_dtype, official=official,
+        official_scale=parse_overrides(official_scale or [], "--official-scale"))
+    given = given_options(ctx, config, values)
+    file_config = config
+    config = run_or_fail(lambda: merge_options("evaluate", EvaluateConfig, given, file_config,
+                                               nested=("official_scale",)))
+    config.show_progress = not quiet
     report = run_or_fail(lambda: run_evaluate(config))
     for split_name in ("train", "test", "total"):
         if split_name in report:
@@ -375,6 +444,106 @@ def evaluate(
         typer.echo(f"official  success {report['official']['success']:.3f}  "
                    f"return {report['official']['return']:.1f}")
     typer.echo(f"report in {out}: report.md, report.json, meta_episodes.jsonl")
+
+
+@app.command()
+def push(
+    path: Annotated[Path, typer.Argument(
+        help="A LeRobot dataset root, or a belief run or checkpoint directory.")],
+    repo_id: Annotated[str, typer.Option(help="The hub repo to create or update: owner/name.")],
+    private: Annotated[bool, typer.Option(help="Create the repo private.")] = False,
+) -> None:
+    """Share a dataset or a belief model on the Hugging Face hub (token: `hf auth login`)."""
+    from pipelines.push import PushConfig
+    from pipelines.push import push as run_push
+
+    config = run_or_fail(lambda: PushConfig(path=path, repo_id=repo_id, private=private))
+    result = run_or_fail(lambda: run_push(config))
+    sent = f" ({', '.join(result.files)})" if result.files else ""
+    typer.echo(f"pushed {result.kind} {path} to {result.url}{sent}")
+
+
+@app.command("import-mcap")
+def import_mcap(
+    paths: Annotated[list[Path], typer.Argument(
+        metavar="FILE... OUT", help="MCAP recordings, then the output directory (a new LeRobot "
+        "dataset).")],
+    state_topic: Annotated[str, typer.Option(help="Topic of the state messages (one a frame).")],
+    state_field: Annotated[str, typer.Option(
+        help="Dotted path(s) to the state in a message, joined by ',' and concatenated, e.g. "
+        "pose.position,joints (an object or array: its numbers in order).")],
+    reward_topic: Annotated[str, typer.Option(help="Topic of the reward messages.")],
+    reward_field: Annotated[str, typer.Option(help="Dotted path to the reward (one number).")],
+    success_topic: Annotated[str | None, typer.Option(help="Topic of success messages.")] = None,
+    success_field: Annotated[str | None, typer.Option(
+        help="Dotted path to success (true/false or a number, nonzero: success).")] = None,
+    episode_topic: Annotated[str | None, typer.Option(
+        help="Each message on this topic starts an episode.")] = None,
+    episode_gap_s: Annotated[float | None, typer.Option(
+        help="Without --episode-topic: a pause of more than this many seconds between states "
+        "starts an episode (default 1.0).")] = None,
+    task_field: Annotated[str | None, typer.Option(
+        help="Dotted path to the task name in the --episode-topic's messages.")] = None,
+    task: Annotated[str, typer.Option(help="Task name of the episodes.")] = "recording",
+    fps: Annotated[int, typer.Option(
+        help="Frame rate of the states: the dataset's fps; rewards align within half a frame."
+    )] = 80,
+) -> None:
+    """Import MCAP recordings (JSON messages) as an action-free LeRobot dataset for pretrain."""
+    from pipelines.mcap import ImportConfig
+    from pipelines.mcap import import_mcap as run_import
+
+    if len(paths) < 2:
+        fail("import-mcap needs at least one FILE and then OUT")
+    config = run_or_fail(lambda: ImportConfig(
+        files=paths[:-1], out=paths[-1], state_topic=state_topic, state_field=state_field,
+        reward_topic=reward_topic, reward_field=reward_field, success_topic=success_topic,
+        success_field=success_field, episode_topic=episode_topic, episode_gap_s=episode_gap_s,
+        task_field=task_field, task=task, fps=fps))
+    result = run_or_fail(lambda: run_import(config))
+    typer.echo(f"read {result.files} file(s): " + ", ".join(
+        f"{topic} {count:,} messages" for topic, count in result.messages.items()))
+    typer.echo(f"wrote {result.episodes:,} episodes, {result.frames:,} frames of a "
+               f"{result.state_dim}-d state to {result.out} in {result.seconds:.1f} s")
+    dropped = f"states dropped: {result.dropped_no_reward:,} without a reward in reach"
+    if config.success_topic is not None:
+        dropped += f", {result.dropped_no_success:,} without a success"
+    if result.short_episodes:
+        dropped += f"; one-frame episodes left out: {result.short_episodes:,}"
+    typer.echo(dropped)
+    rate = result.state_rate_hz
+    if rate is not None and abs(rate - fps) > 0.1 * fps:
+        typer.echo(f"note: the states arrive at about {rate:.3g} Hz, not the --fps {fps} the "
+                   "dataset records; pass --fps to match")
+
+
+@app.command("export-mcap")
+def export_mcap(
+    dataset: Annotated[str, typer.Argument(help="A local dataset directory or hub repo id.")],
+    out: Annotated[Path, typer.Argument(help="The MCAP file to write (new).")],
+    episodes: Annotated[str | None, typer.Option(
+        help="Episode indices joined by ',', ranges allowed: 0,3 or 2-5 (default: all).")] =
+        None,
+    belief: Annotated[str | None, typer.Option(
+        help="Also write the belief's mean and std at each frame: a pretraining run, a "
+        "checkpoint dir or a hub model id.")] = None,
+    state_key: Annotated[str, typer.Option(help="Column holding the state.")] =
+        "observation.state",
+    reward_key: Annotated[str, typer.Option(help="Column holding the reward.")] = "next.reward",
+    device: Annotated[str, typer.Option(help="Where the belief runs: cpu or cuda[:N].")] = "cpu",
+) -> None:
+    """Export a dataset's episodes (and a belief along them) as MCAP, to scrub in Foxglove."""
+    from pipelines.mcap import ExportConfig, parse_episodes
+    from pipelines.mcap import export_mcap as run_export
+
+    config = run_or_fail(lambda: ExportConfig(
+        dataset=dataset, out=out,
+        episodes=None if episodes is None else parse_episodes(episodes), belief=belief,
+        state_key=state_key, reward_key=reward_key, device=device))
+    result = run_or_fail(lambda: run_export(config))
+    typer.echo(f"wrote {result.episodes:,} episodes, {result.frames:,} frames to {out}: " +
+               ", ".join(f"{topic} {count:,}" for topic, count in result.messages.items()))
+    typer.echo(f"import back with: craft import-mcap {out} NEW_DATASET {result.import_flags}")
 
 
 def main() -> None:

@@ -51,10 +51,12 @@ from craft_data.rollout import ACTION_DIM, GOAL_SLICE, STATE_DIM
 from craft_data.vector_env import Assignment, MetaVectorEnv
 from craft_model import BeliefModel
 from craft_model.modeling_policy import ActorCritic
+from pipelines.cluster import check_backend, make_vector_env
 from pipelines.finetune import (
     POLICY_CONFIG,
     POLICY_WEIGHTS,
     TRAINER_STATE,
+    kv_dtype,
     load_policy,
     torch_threads,
 )
@@ -116,7 +118,10 @@ class EvaluateConfig:
     seed: int = 0  # the resets of every meta-episode, the random agent's actions
     num_envs: int = 10  # meta-episodes played at once
     workers: int = 0  # environment processes; 0: one per core
+    backend: str = "local"  # environment workers: local processes, or ray actors
+    ray_address: str | None = None  # ray: auto, HOST:PORT, or None (a local instance)
     device: str = "auto"
+    belief_kv_dtype: str = "bfloat16"  # the belief step's cache: bfloat16 or float32
     official: bool = False
     official_scale: OfficialScale = field(default_factory=OfficialScale)
     show_progress: bool = True
@@ -160,6 +165,7 @@ class EvaluateConfig:
                                  f"got {getattr(self, name)}")
         if self.workers < 0:
             raise ValueError(f"--workers must be >= 0, got {self.workers}")
+        check_backend(self.backend, self.ray_address)
         if self.official:
             self._check_official()
         if self.run is not None:
@@ -172,6 +178,7 @@ class EvaluateConfig:
             raise ValueError(f"--out {self.out} exists and is not empty; choose a new "
                              "REPORT_DIR")
         resolve_device(self.device)
+        kv_dtype(self.belief_kv_dtype)
 
     def _check_official(self) -> None:
         names = self.benchmark_names()
@@ -280,14 +287,16 @@ class PolicyActor:
     before acting (the alignment of ``craft_model.modeling_belief``)."""
 
     def __init__(self, agent: ActorCritic, belief: BeliefModel | None,
-                 device: torch.device) -> None:
+                 device: torch.device, kv_dtype: torch.dtype | None = None) -> None:
         self.agent, self.belief, self.device = agent, belief, device
+        self.kv_dtype = kv_dtype  # of the belief step's cache (finetune's --belief-kv-dtype)
         self.last_belief: np.ndarray | None = None  # (N, 2L) the belief of the last act
 
     def begin(self, seeds: list[int]) -> None:
         n = len(seeds)
         if self.belief is not None:
-            self.cache = self.belief.start(n)  # a new context per meta-episode
+            self.cache = self.belief.start(n, kv_dtype=self.kv_dtype)  # a new context per
+            # meta-episode
         self.arrival = torch.zeros(n, device=self.device)
         self.reset = torch.ones(n, dtype=torch.bool, device=self.device)
         self.prev_action = torch.zeros(n, ACTION_DIM, device=self.device)
@@ -360,7 +369,8 @@ def make_actor(config: EvaluateConfig, device: torch.device) -> Actor:
         return ScriptedActor()
     if config.agent == "random":
         return RandomActor()
-    return PolicyActor(*load_policy(config.run, device), device)
+    return PolicyActor(*load_policy(config.run, device), device,
+                       kv_dtype(config.belief_kv_dtype))
 
 
 # -- playing meta-episodes ----------------------------------------------------------------------
@@ -496,7 +506,7 @@ def summarize(results: list[MetaEpisodeResult]) -> dict:
 
 def evaluate_policy(venv: MetaVectorEnv, tasks: list[TaskVariations], agent: ActorCritic,
                     belief: BeliefModel | None, device: torch.device, variations: int,
-                    seed: int) -> dict:
+                    seed: int, kv_dtype: torch.dtype | None = None) -> dict:
     """The evaluation of a policy in training (``craft finetune --eval-every``): per split,
     the means of :func:`summarize` and each task's success and return.
 
@@ -507,8 +517,8 @@ def evaluate_policy(venv: MetaVectorEnv, tasks: list[TaskVariations], agent: Act
     agent.eval()
     try:
         with torch_threads(1):
-            results = play_all(venv, PolicyActor(agent, belief, device), tasks, variations,
-                               seed)
+            results = play_all(venv, PolicyActor(agent, belief, device, kv_dtype), tasks,
+                               variations, seed)
     finally:
         agent.train(was_training)
     summary = summarize(results)
@@ -625,18 +635,20 @@ def evaluate(config: EvaluateConfig) -> dict:
     actor = make_actor(config, device)  # loads the weights: a bad checkpoint fails here
     tasks = load_tasks(config)
     out = config.out
-    out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "config.json", {**config.to_json(), "device": str(device),
-                                     "tasks": task_keys(tasks)})
     pairs = sum(min(config.variations, len(t.variations)) for t in tasks)
     frames = pairs * config.episodes_per_meta * config.max_steps
     num_envs = min(config.num_envs, pairs)
     tick = time.perf_counter()
-    with MetaVectorEnv(tasks, num_envs, min(config.env_workers, num_envs),
-                       config.episodes_per_meta, config.max_steps, config.seed) as venv, \
-            FrameProgress(frames, 0, config.episodes_per_meta, config.show_progress,
-                          "evaluate") as bar, torch_threads(1):
-        results = play_all(venv, actor, tasks, config.variations, config.seed, bar)
+    with make_vector_env(tasks, num_envs, min(config.env_workers, num_envs),
+                         config.episodes_per_meta, config.max_steps, config.seed,
+                         config.backend, config.ray_address) as venv:
+        # REPORT_DIR only once the environments run: one that cannot start leaves nothing
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(out / "config.json", {**config.to_json(), "device": str(device),
+                                         "tasks": task_keys(tasks)})
+        with FrameProgress(frames, 0, config.episodes_per_meta, config.show_progress,
+                           "evaluate") as bar, torch_threads(1):
+            results = play_all(venv, actor, tasks, config.variations, config.seed, bar)
     wall = time.perf_counter() - tick
     report = summarize(results)
     report["config"] = {**config.to_json(), "device": str(device), **checkpoint_info(config)}

@@ -18,11 +18,9 @@ own ELBO (``finetune`` and ``scratch`` modes), on meta-episodes sampled from a F
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import os
 import time
-import tomllib
 from collections.abc import Iterator, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -39,13 +37,14 @@ from craft_data.benchmarks import (
 )
 from craft_data.collection_store import CollectionStore, collection_status
 from craft_data.contexts import ContextData, load_contexts, sample_windows
-from craft_data.hub import resolve_model
 from craft_data.lerobot_io import collection_features, silence_lerobot_logging
 from craft_data.rollout import ACTION_DIM, STATE_DIM
 from craft_data.vector_env import MetaVectorEnv
 from craft_model import MODEL_TYPES, BeliefModel, build_belief, load_belief, save_belief
 from craft_model.configuration_policy import PolicyConfig
 from craft_model.modeling_policy import ActorCritic
+from pipelines.cluster import check_backend, make_vector_env
+from pipelines.config_file import load_section, merge_options
 from pipelines.ppo import PPOConfig, ReturnScaler, generalized_advantages, ppo_update
 from pipelines.pretrain import needs_actions, resolve_device, to_tensors
 from pipelines.progress import FrameProgress
@@ -61,6 +60,17 @@ from pipelines.run_dir import (
 
 BELIEFS = (*MODEL_TYPES, "none")
 BELIEF_MODES = ("frozen", "finetune", "scratch")
+# dtypes of the keys and values a belief step caches in rollouts (craft_model's
+# BeliefModel.start): bfloat16 about halves the cost of a CRAFT step on long contexts
+# (bench/belief_step.py), its beliefs within about 5e-3 of float32's
+KV_DTYPES = ("bfloat16", "float32")
+
+
+def kv_dtype(name: str) -> torch.dtype:
+    """The torch dtype of ``--belief-kv-dtype`` ``name``; a ValueError for any other name."""
+    if name not in KV_DTYPES:
+        raise ValueError(f"unknown --belief-kv-dtype {name!r}; valid: {', '.join(KV_DTYPES)}")
+    return getattr(torch, name)
 
 
 @dataclass
@@ -95,8 +105,11 @@ class FinetuneConfig:
     episodes_per_meta: int = 10  # n_H
     max_steps: int = 500  # H, MetaWorld's horizon
     workers: int = 0  # environment processes; 0: one per core
+    backend: str = "local"  # environment workers: local processes, or ray actors
+    ray_address: str | None = None  # ray: auto, HOST:PORT, or None (a local instance)
     seed: int = 0  # environments, policy sampling, minibatches, ELBO draws
     device: str = "auto"
+    belief_kv_dtype: str = "bfloat16"  # the rollouts' belief step cache: bfloat16 or float32
     eval_every: int = 0  # updates between evaluations on train and test tasks; 0: none
     eval_variations: int = 2  # evaluated variations of each train and test task
     checkpoint_every: int = 5  # updates between checkpoints (and at the end)
@@ -131,6 +144,7 @@ class FinetuneConfig:
         if self.model and (self.belief == "none" or self.belief_init):
             raise ValueError("--model overrides apply to a belief built from scratch only")
         validate_benchmark(self.benchmark, "train")
+        check_backend(self.backend, self.ray_address)
         for name in ("num_envs", "episodes_per_meta", "max_steps", "checkpoint_every",
                      "variations"):
             if getattr(self, name) < 1:
@@ -152,6 +166,7 @@ class FinetuneConfig:
                              "RUN/experience on --resume: --no-experience needs "
                              "--belief-mode frozen or --belief none")
         resolve_device(self.device)
+        kv_dtype(self.belief_kv_dtype)
 
     @property
     def frames_per_update(self) -> int:
@@ -182,42 +197,14 @@ RESUME_IDENTITY = ("belief", "belief_init", "belief_mode", "benchmark", "variati
                    "normalize_rewards", "ppo", "elbo", "model", "experience")
 
 
-def load_config_file(path: str | os.PathLike) -> dict:
-    """The options of a TOML file: its ``[finetune]`` table, or its top level."""
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"--config {path}: no such file") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"--config {path} is not valid TOML: {e}") from None
-    data = data.get("finetune", data)
-    names = {f.name for f in dataclasses.fields(FinetuneConfig)} - {"show_progress"}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise ValueError(f"--config {path}: unknown options {unknown}; known: {sorted(names)}")
-    return data
-
-
 def config_from(options: Mapping, file: str | os.PathLike | None = None) -> FinetuneConfig:
-    """Defaults < the ``--config`` file < ``options`` (the flags given; None = not given).
-
-    Nested tables (``ppo``, ``elbo``, ``model``) merge key by key.
-    """
-    merged: dict = load_config_file(file) if file else {}
-    for key, value in options.items():
-        if value is None:
-            continue
-        if key in ("ppo", "elbo", "model") and isinstance(value, Mapping):
-            merged[key] = {**merged.get(key, {}), **value}
-        else:
-            merged[key] = value
-    if "out" not in merged:
+    """Defaults < the ``--config`` file's ``[finetune]`` table < ``options`` (the flags given;
+    None = not given). Nested tables (``ppo``, ``elbo``, ``model``) merge key by key."""
+    if options.get("out") is None and not (file and "out" in load_section(
+            file, "finetune", FinetuneConfig)):
         raise ValueError("finetune needs --out (or out = ... in the --config file)")
-    try:
-        return FinetuneConfig(**merged)
-    except TypeError as e:  # an unknown key inside ppo / elbo
-        raise ValueError(f"invalid finetune options: {e}") from None
+    return merge_options("finetune", FinetuneConfig, options, file,
+                         nested=("ppo", "elbo", "model"))
 
 
 # -- the belief and the agent --------------------------------------------------------------------
@@ -227,7 +214,7 @@ def prepare_belief(config: FinetuneConfig, device: torch.device) -> BeliefModel 
     if config.belief == "none":
         return None
     if config.belief_init:
-        belief = load_belief(resolve_model(config.belief_init), expected_type=config.belief,
+        belief = load_belief(config.belief_init, expected_type=config.belief,
                              device=device)
     else:
         belief = build_belief(config.belief, state_dim=STATE_DIM, action_dim=ACTION_DIM,
@@ -288,7 +275,8 @@ class Rollout:
 
 
 def run_meta_episode(venv: MetaVectorEnv, agent: ActorCritic, belief: BeliefModel | None,
-                     device: torch.device, deterministic: bool = False) -> Rollout:
+                     device: torch.device, deterministic: bool = False,
+                     kv_dtype: torch.dtype | None = None) -> Rollout:
     """Act for one meta-episode in every environment (Algorithm 1: step, observe, act).
 
     The belief's cache lives for this meta-episode only: a new ``start`` is a cleared context.
@@ -304,7 +292,7 @@ def run_meta_episode(venv: MetaVectorEnv, agent: ActorCritic, belief: BeliefMode
     beliefs = None
     if belief is not None:
         beliefs = np.empty((T, N, 2 * belief.config.latent_dim), np.float32)
-        cache = belief.start(N)
+        cache = belief.start(N, kv_dtype=kv_dtype)
         arrival = torch.zeros(N, device=device)
         reset = torch.ones(N, dtype=torch.bool, device=device)
         prev_action = torch.zeros(N, ACTION_DIM, device=device)
@@ -654,11 +642,13 @@ def evaluate_agent(config: FinetuneConfig, eval_envs: dict[str, MetaVectorEnv],
     tasks = evaluation_tasks(config)
     if "all" not in eval_envs:
         meta_episodes = sum(len(t.variations) for t in tasks)
-        eval_envs["all"] = MetaVectorEnv(tasks, min(config.num_envs, meta_episodes),
-                                         config.env_workers, config.episodes_per_meta,
-                                         config.max_steps, config.seed + 10_000)
+        eval_envs["all"] = make_vector_env(tasks, min(config.num_envs, meta_episodes),
+                                           config.env_workers, config.episodes_per_meta,
+                                           config.max_steps, config.seed + 10_000,
+                                           config.backend, config.ray_address)
     summary = evaluate_policy(eval_envs["all"], tasks, agent, belief, device,
-                              config.eval_variations, config.seed + 10_000)
+                              config.eval_variations, config.seed + 10_000,
+                              kv_dtype(config.belief_kv_dtype))
     return {f"eval_{split}_{k}": v for split, stats in summary.items()
             for k, v in stats.items() if k != "tasks"}
 
@@ -690,8 +680,8 @@ def finetune(config: FinetuneConfig) -> Path:
                                config.episodes_per_meta * config.max_steps, with_actions,
                                config.max_steps) if config.learns_belief else None
 
-    venv = MetaVectorEnv(tasks, config.num_envs, config.env_workers, config.episodes_per_meta,
-                         config.max_steps, config.seed)
+    venv = make_vector_env(tasks, config.num_envs, config.env_workers, config.episodes_per_meta,
+                           config.max_steps, config.seed, config.backend, config.ray_address)
     eval_envs: dict[str, MetaVectorEnv] = {}
     try:
         if resumed:
@@ -734,7 +724,8 @@ def _train(config: FinetuneConfig, run: Path, learner: Learner, venv: MetaVector
         for update in range(start + 1, config.updates + 1):
             tick = time.perf_counter()
             with torch_threads(1):
-                rollout = run_meta_episode(venv, agent, belief, device)
+                rollout = run_meta_episode(venv, agent, belief, device,
+                                           kv_dtype=kv_dtype(config.belief_kv_dtype))
             rollout_s = time.perf_counter() - tick
             record: dict = {"step": update, "frames": learner.frames + rollout.frames}
             stats = episode_stats(rollout, config.episodes_per_meta)
