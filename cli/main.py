@@ -38,6 +38,8 @@ def parse_floats(text: str, option: str) -> tuple[float, ...]:
         fail(f"{option} takes comma-separated numbers, got {text!r}")
 
 
+RayAddress = Annotated[str | None, typer.Option(
+    help="With --backend ray: auto or HOST:PORT of a cluster (default: a local instance).")]
 CONFIG_HELP = ("TOML file of these options (its [{0}] table, as in configs/paper_ml10.toml); "
                "flags given override it.")
 
@@ -84,9 +86,7 @@ def collect(
     backend: Annotated[str, typer.Option(
         help="local (worker processes) or ray (shards of meta-episodes as Ray tasks).")] =
         "local",
-    ray_address: Annotated[str | None, typer.Option(
-        help="With --backend ray: auto or HOST:PORT of a cluster (default: a local instance)."
-    )] = None,
+    ray_address: RayAddress = None,
     config: Annotated[Path | None, typer.Option(help=CONFIG_HELP.format("collect"))] = None,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
@@ -267,9 +267,7 @@ def finetune(
     backend: Annotated[str, typer.Option(
         help="Environment workers: local processes, or ray actors (the learner stays here).")] =
         "local",
-    ray_address: Annotated[str | None, typer.Option(
-        help="With --backend ray: auto or HOST:PORT of a cluster (default: a local instance)."
-    )] = None,
+    ray_address: RayAddress = None,
     seed: Annotated[int, typer.Option()] = 0,
     device: Annotated[str, typer.Option(help="auto, cpu or cuda[:N].")] = "auto",
     belief_kv_dtype: Annotated[str, typer.Option(
@@ -404,9 +402,7 @@ def evaluate(
     backend: Annotated[str, typer.Option(
         help="Environment workers: local processes, or ray actors (the learner stays here).")] =
         "local",
-    ray_address: Annotated[str | None, typer.Option(
-        help="With --backend ray: auto or HOST:PORT of a cluster (default: a local instance)."
-    )] = None,
+    ray_address: RayAddress = None,
     device: Annotated[str, typer.Option(help="auto, cpu or cuda[:N].")] = "auto",
     belief_kv_dtype: Annotated[str, typer.Option(
         help="bfloat16 or float32: the keys and values the belief step caches (bfloat16 "

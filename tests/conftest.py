@@ -59,3 +59,16 @@ def small_collection(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("collections") / "small"
     collect(CollectConfig(out=out, workers=2, **SMALL), show_progress=False)
     return out
+
+
+@pytest.fixture(scope="session")
+def reach4(tmp_path_factory) -> Path:
+    """4 variations of reach-v3, 2 episodes of 30 steps each: enough for a held-out split that
+    the probes can score."""
+    from pipelines.collect import CollectConfig, collect
+
+    out = tmp_path_factory.mktemp("collections") / "reach4"
+    collect(CollectConfig(out=out, benchmark="reach-v3", split="train", variations=4,
+                          meta_episodes=1, episodes_per_meta=2, max_steps=30, workers=1),
+            show_progress=False)
+    return out

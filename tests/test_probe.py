@@ -225,28 +225,17 @@ def test_probe_without_goals_and_errors():
 # ------------------------------------------------------------------ probe_run
 
 
-@pytest.fixture(scope="module")
-def reach_collection(tmp_path_factory):
-    from pipelines.collect import CollectConfig, collect
-
-    out = tmp_path_factory.mktemp("probe") / "reach"
-    collect(CollectConfig(out=out, benchmark="reach-v3", split="train", variations=4,
-                          meta_episodes=1, episodes_per_meta=2, max_steps=30, workers=1),
-            show_progress=False)
-    return out
-
-
 @pytest.mark.parametrize("model", ["gru", "varibad"])
-def test_probe_run_end_to_end(reach_collection, tmp_path, model):
+def test_probe_run_end_to_end(reach4, tmp_path, model):
     run = tmp_path / "run"
     save_belief(tiny_belief(model, state_dim=39, action_dim=4), run / "checkpoints" / "last")
-    result = probe_run(run, reach_collection, positions=(1, 10, 100), seed=0)
+    result = probe_run(run, reach4, positions=(1, 10, 100), seed=0)
     assert result["positions"] == [1, 10]  # contexts are 2 x 30 frames
     assert result["tasks"] == ["reach-v3"] and result["chance"] == 1.0
     assert result["contexts"] == {1: 4, 10: 4} and result["variations"] == {1: 4, 10: 4}
     assert result["folds"] == 4 and result["accuracy"][10] == 1.0  # one task
     assert all(np.isfinite(result[m][10]) for m in ("goal_r2", "goal_r2_mean", "reward_r2"))
-    assert result["run"] == str(run) and result["dataset"] == str(reach_collection)
+    assert result["run"] == str(run) and result["dataset"] == str(reach4)
     json.dumps(result)
     table = format_probe(result)
     assert table.splitlines()[1].split() == ["metric", "p=1", "p=10"]

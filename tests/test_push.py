@@ -23,18 +23,6 @@ TOKEN = "hf_NotARealTokenButItMustNeverBePrinted0000"
 
 
 @pytest.fixture(scope="module")
-def reach4(tmp_path_factory):
-    """4 variations of reach-v3: enough for a held-out split that the probes can score."""
-    from pipelines.collect import CollectConfig, collect
-
-    out = tmp_path_factory.mktemp("push") / "reach4"
-    collect(CollectConfig(out=out, benchmark="reach-v3", split="train", variations=4,
-                          meta_episodes=1, episodes_per_meta=2, max_steps=30, workers=1),
-            show_progress=False)
-    return out
-
-
-@pytest.fixture(scope="module")
 def pretrain_run(reach4, tmp_path_factory):
     from pipelines.pretrain import PretrainConfig, pretrain
 
