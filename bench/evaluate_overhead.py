@@ -5,8 +5,9 @@
 The plain loop (``bench/collect_throughput.py``'s: ``env.step`` + the scripted policy with the
 goal filled in, nothing recorded) runs the same tasks, variations, episodes and steps split over
 the same number of processes (2); ``craft evaluate`` adds its meta-episode bookkeeping, worker
-pipes and per-task statistics. Goal (issue 5): evaluation wall time at most 1.3 x plain. The
-report of the evaluation is kept in ``--out`` (the issue's full scripted reference report).
+pipes and per-task statistics. Neither side counts the building of the benchmark object.
+Goal (issue 5): evaluation wall time at most 1.3 x plain. The report of the evaluation is kept
+in ``--out`` (the issue's full scripted reference report).
 """
 
 from __future__ import annotations
@@ -30,21 +31,25 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=2, help="n_H")
     parser.add_argument("--max-steps", type=int, default=500)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--num-envs", type=int, default=30, help="craft evaluate --num-envs")
     parser.add_argument("--out", type=Path, default=Path("runs/scripted-report"))
     args = parser.parse_args()
     from craft_data.benchmarks import load_benchmark
     from pipelines.evaluate import EvaluateConfig, evaluate, format_report
 
     shutil.rmtree(args.out, ignore_errors=True)
+    # built before either side is timed (metaworld's benchmark object takes about 8 s; the plain
+    # loop gets it from the same cache)
+    tasks = load_benchmark(args.benchmark, "all", args.variations, 0)
     config = EvaluateConfig(out=args.out, agent="scripted", benchmark=args.benchmark,
                             split="all", variations=args.variations,
                             episodes_per_meta=args.episodes, max_steps=args.max_steps,
-                            workers=args.workers, show_progress=False)
+                            workers=args.workers, num_envs=args.num_envs,
+                            show_progress=False)
     start = time.perf_counter()
     report = evaluate(config)
     evaluated = time.perf_counter() - start
 
-    tasks = load_benchmark(args.benchmark, "all", args.variations, 0)
     frames, plain = parallel_plain_loops(list(tasks), args.episodes, args.max_steps,
                                          args.workers)
     print(f"{args.benchmark}: {len(tasks)} tasks x {args.variations} variations x "

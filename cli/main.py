@@ -397,7 +397,7 @@ def evaluate(
     official_scale: Annotated[list[str] | None, typer.Option(
         help="metalearning_evaluation setting KEY=VALUE (repeatable), e.g. num_evals=2.")] =
         None,
-    num_envs: Annotated[int, typer.Option(help="Meta-episodes played at once.")] = 10,
+    num_envs: Annotated[int, typer.Option(help="Meta-episodes played at once.")] = 30,
     workers: Annotated[int, typer.Option(help="Environment processes (0: one per core).")] = 0,
     backend: Annotated[str, typer.Option(
         help="Environment workers: local processes, or ray actors (the learner stays here).")] =

@@ -68,6 +68,15 @@ class _EnvCache:
 _CACHE = _EnvCache()
 
 
+def scripted_action(policy, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """What MetaWorld's scripted ``policy`` does in raw observation ``obs`` when shown the
+    hidden ``goal`` (the policies read it from the observation's last 3 dims; the envs of the
+    ML benchmarks zero them). Unclipped: the caller adds noise, then clips."""
+    privileged = np.array(obs, np.float64)
+    privileged[GOAL_SLICE] = goal
+    return policy.get_action(privileged)
+
+
 def run_meta_episode(spec: MetaEpisodeSpec) -> dict[str, np.ndarray]:
     """Run ``spec`` and return its frames as arrays of length episodes x max_steps.
 
@@ -104,9 +113,7 @@ def run_meta_episode(spec: MetaEpisodeSpec) -> dict[str, np.ndarray]:
                 if spec.policy == "random":
                     action = rng.uniform(-1.0, 1.0, ACTION_DIM)
                 else:
-                    privileged = obs.copy()
-                    privileged[GOAL_SLICE] = goal
-                    action = policy.get_action(privileged)
+                    action = scripted_action(policy, obs, goal)
                     if spec.noise > 0:
                         action = action + rng.normal(0.0, spec.noise, ACTION_DIM)
                 action = np.clip(action, -1.0, 1.0).astype(np.float32)

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from craft_data.benchmarks import TaskVariations
-from craft_data.rollout import GOAL_SLICE
+from craft_data.rollout import GOAL_SLICE, scripted_action
 
 SEED_STREAM = 7  # keeps the environments' draws apart from the collection's
 
@@ -81,8 +81,11 @@ class MetaEpisodeEnv:
         self.env = None
         self.task = self.variation = None
         self.goal = np.zeros(3, np.float32)
+        self._policies: dict[str, object] = {}  # scripted, per task: for step(None)
+        self._raw_obs: np.ndarray | None = None  # the state to act in, goal slots as given
 
     def _observe(self, obs: np.ndarray) -> np.ndarray:
+        self._raw_obs = obs
         obs = np.asarray(obs, np.float32).copy()
         obs[GOAL_SLICE] = 0.0
         return obs
@@ -114,7 +117,19 @@ class MetaEpisodeEnv:
         self.episode = 0
         return self._episode_reset()
 
-    def step(self, action: np.ndarray):
+    def scripted_action(self) -> np.ndarray:
+        """MetaWorld's scripted policy of this task in the current state, shown the hidden
+        goal (evaluation's upper bound: it runs here, where the goal is)."""
+        from metaworld.policies import ENV_POLICY_MAP
+
+        if self.task not in self._policies:
+            self._policies[self.task] = ENV_POLICY_MAP[self.task]()
+        return scripted_action(self._policies[self.task], self._raw_obs, self.goal)
+
+    def step(self, action: np.ndarray | None):
+        """One step with ``action``, or (None) with the task's scripted policy's."""
+        if action is None:
+            action = self.scripted_action()
         obs, reward, _terminated, _truncated, info = self.env.step(
             np.clip(action, -1.0, 1.0).astype(np.float32))
         self.t += 1
@@ -278,10 +293,16 @@ class MetaVectorEnv:
                 raise ValueError(f"{a} is outside the {len(self._task_sizes)} tasks and their "
                                  "variations")
 
-    def step(self, actions: np.ndarray) -> StepResult:
-        actions = np.asarray(actions, np.float32)
-        items = self._gather(self._request("step", [actions[indices]
-                                                    for indices in self._slices]))
+    def step(self, actions: np.ndarray | None) -> StepResult:
+        """Every environment steps with its row of ``actions`` (N, 4); None: with its task's
+        MetaWorld scripted policy, shown the hidden goal, run beside the environment in its
+        worker (no round trip of the goal, and the policies run in parallel)."""
+        if actions is None:
+            payloads = [[None] * len(indices) for indices in self._slices]
+        else:
+            actions = np.asarray(actions, np.float32)
+            payloads = [actions[indices] for indices in self._slices]
+        items = self._gather(self._request("step", payloads))
         (obs, reward, success, episode_end, meta_end, final, tasks, variations,
          goals) = zip(*items, strict=True)
         self.tasks, self.variations = list(tasks), np.array(variations)

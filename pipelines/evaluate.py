@@ -116,7 +116,7 @@ class EvaluateConfig:
     max_steps: int | None = None  # H; None: the run's (500 without a run)
     benchmark_seed: int | None = None  # decides the variations; None: the run's (0 without)
     seed: int = 0  # the resets of every meta-episode, the random agent's actions
-    num_envs: int = 10  # meta-episodes played at once
+    num_envs: int = 30  # meta-episodes played at once (more: fewer round trips per frame)
     workers: int = 0  # environment processes; 0: one per core
     backend: str = "local"  # environment workers: local processes, or ray actors
     ray_address: str | None = None  # ray: auto, HOST:PORT, or None (a local instance)
@@ -272,12 +272,13 @@ def check_context(run: Path, tokens: int, what: str) -> None:
 class Actor(Protocol):
     """What plays a batch of meta-episodes: ``begin`` new ones, then, each step, ``act`` on the
     states and ``observe`` what the step gave (the reward of arriving at the next state and
-    whether it starts an episode)."""
+    whether it starts an episode). ``act`` returning None lets each environment's scripted
+    policy act (``MetaVectorEnv.step(None)``)."""
 
     def begin(self, seeds: list[int]) -> None: ...
 
     def act(self, states: np.ndarray, goals: np.ndarray | None, tasks: list[str]
-            ) -> np.ndarray: ...
+            ) -> np.ndarray | None: ...
 
     def observe(self, rewards: np.ndarray, episode_starts: np.ndarray) -> None: ...
 
@@ -320,30 +321,15 @@ class PolicyActor:
 
 
 class ScriptedActor:
-    """MetaWorld's scripted policy of each task, shown the hidden goal (an upper bound)."""
-
-    def __init__(self) -> None:
-        self.policies: dict[str, object] = {}
+    """MetaWorld's scripted policy of each task, shown the hidden goal (an upper bound). It runs
+    beside each environment, in its worker (``MetaVectorEnv.step(None)``): that is where the
+    goal is, and the policies of all environments then run in parallel."""
 
     def begin(self, seeds: list[int]) -> None:
         pass
 
-    def act(self, states: np.ndarray, goals: np.ndarray | None, tasks: list[str]
-            ) -> np.ndarray:
-        import warnings
-
-        from metaworld.policies import ENV_POLICY_MAP
-
-        privileged = states.astype(np.float64)
-        privileged[:, GOAL_SLICE] = goals
-        actions = np.empty((len(tasks), ACTION_DIM), np.float32)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # gains beyond the bounds: clipped
-            for k, task in enumerate(tasks):
-                if task not in self.policies:
-                    self.policies[task] = ENV_POLICY_MAP[task]()
-                actions[k] = np.clip(self.policies[task].get_action(privileged[k]), -1.0, 1.0)
-        return actions
+    def act(self, states: np.ndarray, goals: np.ndarray | None, tasks: list[str]) -> None:
+        return None  # the environments' own scripted policies act
 
     def observe(self, rewards: np.ndarray, episode_starts: np.ndarray) -> None:
         pass
@@ -445,27 +431,35 @@ def play_all(venv: MetaVectorEnv, actor: Actor, tasks: list[TaskVariations],
              ) -> list[MetaEpisodeResult]:
     """The first ``variations`` variations of every task, ``venv.num_envs`` at a time.
 
-    A last, partial batch is filled with repeats of its last meta-episode, left out after.
+    Environment k plays the k-th contiguous run of the (task, variation) list, so that it
+    stays on one task as long as it can: each task an environment meets is a MetaWorld
+    environment built in its worker (about 0.15 s), and the results do not depend on which
+    environment plays what. Rounds with fewer meta-episodes left than environments fill the
+    idle ones with a repeat, left out after. Results come in the order of the list.
     """
     keys = task_keys(tasks)
     pairs = [(i, v) for i, task in enumerate(tasks) for v in range(min(variations,
                                                                          len(task.variations)))]
     N, n_H, H = venv.num_envs, venv.episodes_per_meta, venv.max_steps
-    results = []
-    for first in range(0, len(pairs), N):
-        batch = pairs[first:first + N]
+    rounds = -(-len(pairs) // N)
+    results: list[tuple[int, MetaEpisodeResult]] = []
+    for r in range(rounds):
+        batch = [j for j in range(r, N * rounds, rounds) if j < len(pairs)]  # env k: k*R + r
         padded = batch + [batch[-1]] * (N - len(batch))
-        played = play(venv, actor, [Assignment(i, v, meta_episode_seed(seed, tasks[i], v))
-                                    for i, v in padded])
+        played = play(venv, actor, [Assignment(pairs[j][0], pairs[j][1],
+                                               meta_episode_seed(seed, tasks[pairs[j][0]],
+                                                                 pairs[j][1]))
+                                    for j in padded])
         returns = played.rewards.reshape(n_H, H, N).sum(1)  # (n_H, N)
         succeeded = played.success.reshape(n_H, H, N).any(1)
-        for k, (i, _) in enumerate(batch):
-            results.append(MetaEpisodeResult(keys[i], tasks[i].split,
-                                             int(played.variations[k]), returns[:, k].copy(),
-                                             succeeded[:, k].copy()))
+        for k, j in enumerate(batch):
+            i = pairs[j][0]
+            results.append((j, MetaEpisodeResult(keys[i], tasks[i].split,
+                                                 int(played.variations[k]),
+                                                 returns[:, k].copy(), succeeded[:, k].copy())))
         if progress is not None:
             progress.advance(len(batch) * n_H * H)
-    return results
+    return [result for _, result in sorted(results, key=lambda item: item[0])]
 
 
 # -- metrics ------------------------------------------------------------------------------------
