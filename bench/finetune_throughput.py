@@ -15,8 +15,10 @@ n_H x 500 steps, 2 environment processes):
                same normalisation, the same truncation bootstrapping) on an adapter of the same
                MetaVectorEnv; with torch's default threads and with 1 thread, the faster kept
 
-Ours are timed by their per-update seconds (rollout, PPO, I/O: the steady state, without the
-environment processes' start); SB3 by the wall time of ``learn`` on an already started env.
+Each system first runs one update that is not timed: it starts the environment processes and
+builds MetaWorld's environments as their tasks are first drawn (a cost that would otherwise fall
+on whichever system runs first). Then ours are timed by their per-update seconds (rollout, PPO,
+I/O), SB3 by the wall time of a further ``learn`` on the same env.
 Goals: none >= 1.2 x sb3; craft >= 0.75 x none. Needs ``pip install -e .[bench]``.
 """
 
@@ -45,13 +47,14 @@ def ours(out: Path, belief: str, args, experience: bool = False,
     steps = args.num_envs * args.episodes_per_meta * 500
     run = finetune(FinetuneConfig(
         out=out, belief=belief, belief_init=init, belief_mode=mode, benchmark="ML10",
-        frames=args.updates * steps, num_envs=args.num_envs,
+        frames=(args.updates + 1) * steps, num_envs=args.num_envs,
         episodes_per_meta=args.episodes_per_meta, workers=2, experience=experience,
         belief_kv_dtype=kv_dtype,
         checkpoint_every=args.updates, show_progress=False))
     records = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
-    seconds = sum(r["rollout_s"] + r["elbo_s"] + r["ppo_s"] + r["io_s"] for r in records)
-    return records[-1]["frames"] / seconds
+    timed = records[1:]  # the first update warms up
+    seconds = sum(r["rollout_s"] + r["elbo_s"] + r["ppo_s"] + r["io_s"] for r in timed)
+    return (records[-1]["frames"] - records[0]["frames"]) / seconds
 
 
 def sb3(args, threads: int | None) -> float:
@@ -117,9 +120,10 @@ def sb3(args, threads: int | None) -> float:
                 clip_range=0.1, ent_coef=1e-3, vf_coef=0.5, max_grad_norm=0.5,
                 policy_kwargs=dict(net_arch=[256, 256], activation_fn=torch.nn.Tanh),
                 device="cpu", seed=0, verbose=0)
+    model.learn(total_timesteps=args.num_envs * T)  # the warm-up update
     frames = args.updates * args.num_envs * T
     start = time.perf_counter()
-    model.learn(total_timesteps=frames)
+    model.learn(total_timesteps=frames, reset_num_timesteps=False)
     seconds = time.perf_counter() - start
     env.close()
     torch.set_num_threads(before)
@@ -134,7 +138,8 @@ def main() -> None:
     args = parser.parse_args()
     frames = args.updates * args.num_envs * args.episodes_per_meta * 500
     print(f"{args.num_envs} envs x {args.episodes_per_meta} episodes x 500 steps, "
-          f"{args.updates} updates = {frames:,} frames per system; 2 env processes")
+          f"{args.updates} timed updates = {frames:,} frames per system (after one warm-up "
+          "update); 2 env processes")
     with tempfile.TemporaryDirectory() as tmp:
         rate = {
             "none": ours(Path(tmp) / "none", "none", args),
