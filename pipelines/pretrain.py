@@ -364,7 +364,9 @@ def _pretrain(config: PretrainConfig, ranks: Ranks, device: torch.device) -> Pat
                     save_checkpoint(run, belief, optimizer, step, rng, device, states)
     if ranks.main:
         tb.close()
-        write_json(run / "eval.json", evaluate(belief, prepared, config, device))
+        # "step": the checkpoint these figures describe (craft push matches it)
+        write_json(run / "eval.json", {"step": config.steps,
+                                       **evaluate(belief, prepared, config, device)})
     return run
 
 

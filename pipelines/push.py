@@ -29,7 +29,7 @@ from craft_data.hub import REPO_ID, is_dataset_root
 from craft_data.lerobot_io import open_dataset, silence_lerobot_logging
 from craft_model.checkpoint import CONFIG_NAME, WEIGHTS_NAME, checkpoint_dir, load_belief
 from pipelines.probe import METRICS, format_probe
-from pipelines.run_dir import CHECKPOINTS, last_checkpoint
+from pipelines.run_dir import CHECKPOINTS
 
 EVAL_NAME = "eval.json"
 CARD_NAME = "README.md"
@@ -146,29 +146,21 @@ def describe_source(path: str | Path) -> ModelSource:
                                                   "config.json").is_file():
         run = checkpoint.parent.parent
     run_config = _read_json(run / "config.json") if run is not None else None
-    if run is None:  # a bare checkpoint (e.g. a hub snapshot): its own eval.json, if any
-        eval_path, note = checkpoint / EVAL_NAME, "no eval.json beside the checkpoint"
-    else:
-        eval_path, note = run / EVAL_NAME, "the run has no eval.json"
-        if last_checkpoint(run) != checkpoint:
-            eval_path, note = None, ("the run's eval.json describes its last checkpoint, not "
-                                     f"{checkpoint.name}")
-        elif eval_path.is_file() and not _eval_is_current(eval_path, checkpoint, run_config):
-            eval_path, note = None, "the run's eval.json predates this checkpoint"
-    evaluation = _read_json(eval_path) if eval_path is not None and eval_path.is_file() else None
+    # a bare checkpoint (e.g. a hub snapshot) may hold its own eval.json; a run's is RUN/eval.json
+    eval_path = (checkpoint if run is None else run) / EVAL_NAME
+    evaluation, note = None, (f"no {EVAL_NAME} beside the checkpoint" if run is None
+                              else f"the run has no {EVAL_NAME}")
+    if eval_path.is_file():
+        evaluation = _read_json(eval_path)
+        step = checkpoint.name.removeprefix("step-")
+        if run is not None and (not step.isdigit() or evaluation.get("step") != int(step)):
+            described = evaluation.get("step")
+            note = (f"the run's {EVAL_NAME} describes "
+                    f"{'an unknown step' if described is None else f'step {described}'}, not "
+                    f"{checkpoint.name}")
+            evaluation = None
     return ModelSource(checkpoint, run, run_config, evaluation,
                        None if evaluation is not None else note)
-
-
-def _eval_is_current(eval_path: Path, checkpoint: Path, run_config: dict | None) -> bool:
-    """Whether RUN/eval.json was written for this (last) checkpoint: pretraining writes it once
-    the final step is saved; a run resumed for more steps and not yet finished has an older one.
-    The final step is the configured one, else (a resumed run keeps its first config.json) the
-    file times tell."""
-    step = checkpoint.name.removeprefix("step-")
-    if run_config is not None and step.isdigit() and int(step) == run_config.get("steps"):
-        return True
-    return eval_path.stat().st_mtime >= (checkpoint / WEIGHTS_NAME).stat().st_mtime
 
 
 def build_model_folder(path: str | Path, repo_id: str) -> Path:

@@ -53,6 +53,7 @@ def test_folder_and_card_of_a_pretraining_run(pretrain_run, reach4, monkeypatch)
             assert (folder / name).read_bytes() == (last / name).read_bytes()
         evaluation = json.loads((folder / "eval.json").read_text())
         assert evaluation == json.loads((pretrain_run / "eval.json").read_text())
+        assert evaluation["step"] == 4  # the checkpoint it describes
         # the folder is what a download gives: it loads to the run's own weights
         ours, theirs = load_belief(folder).state_dict(), load_belief(pretrain_run).state_dict()
         assert all(torch.equal(ours[k], theirs[k]) for k in theirs)
@@ -90,7 +91,7 @@ def test_an_older_checkpoint_goes_up_without_the_runs_figures(pretrain_run):
             "README.md", "config.json", "model.safetensors"]
         card = (folder / "README.md").read_text()
         assert "checkpoint `step-0000002`" in card
-        assert "describes its last checkpoint, not step-0000002" in card
+        assert "describes step 4, not step-0000002" in card
     finally:
         shutil.rmtree(folder)
 
