@@ -206,12 +206,10 @@ def pretrain(
         resume=resume, state_key=state_key, reward_key=reward_key, decode=decode,
         log_every=log_every, checkpoint_every=checkpoint_every,
         model=parse_overrides(model or []))
-    if out is None and config is None:
-        fail("pretrain needs --out RUN")
     given = given_options(ctx, config, values)
     file_config = config
     config = run_or_fail(lambda: merge_options("pretrain", PretrainConfig, given, file_config,
-                                               nested=("model",)))
+                                               nested=("model",), required=("out",)))
     config.show_progress = not quiet
     run = run_or_fail(lambda: run_pretrain(config))
     from pipelines.distributed import is_main_process

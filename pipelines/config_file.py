@@ -42,11 +42,13 @@ def load_section(path: str | os.PathLike, command: str, config_type: type) -> di
 
 
 def merge_options(command: str, config_type: type, options: Mapping,
-                  file: str | os.PathLike | None = None, nested: tuple[str, ...] = ()):
+                  file: str | os.PathLike | None = None, nested: tuple[str, ...] = (),
+                  required: tuple[str, ...] = ()):
     """``config_type`` built from defaults < the file's ``[command]`` table < ``options``.
 
     ``options`` are the flags given (None: not given). Tables named in ``nested`` (a
-    finetune's ``ppo``, ``elbo``, ``model``) merge key by key rather than replace.
+    finetune's ``ppo``, ``elbo``, ``model``) merge key by key rather than replace. A field of
+    ``required`` missing from both is refused by its flag's name.
     """
     merged: dict = load_section(file, command, config_type) if file else {}
     for key, value in options.items():
@@ -56,6 +58,10 @@ def merge_options(command: str, config_type: type, options: Mapping,
             merged[key] = {**merged.get(key, {}), **value}
         else:
             merged[key] = value
+    for key in required:
+        if merged.get(key) is None:
+            flag = "--" + key.replace("_", "-")
+            raise ValueError(f"{command} needs {flag} (or {key} = ... in the --config file)")
     try:
         return config_type(**merged)
     except TypeError as e:  # a required option missing, or an unknown key in a nested table

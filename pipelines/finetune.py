@@ -44,7 +44,7 @@ from craft_model import MODEL_TYPES, BeliefModel, build_belief, load_belief, sav
 from craft_model.configuration_policy import PolicyConfig
 from craft_model.modeling_policy import ActorCritic
 from pipelines.cluster import check_backend, make_vector_env
-from pipelines.config_file import load_section, merge_options
+from pipelines.config_file import merge_options
 from pipelines.ppo import PPOConfig, ReturnScaler, generalized_advantages, ppo_update
 from pipelines.pretrain import needs_actions, resolve_device, to_tensors
 from pipelines.progress import FrameProgress
@@ -200,11 +200,8 @@ RESUME_IDENTITY = ("belief", "belief_init", "belief_mode", "benchmark", "variati
 def config_from(options: Mapping, file: str | os.PathLike | None = None) -> FinetuneConfig:
     """Defaults < the ``--config`` file's ``[finetune]`` table < ``options`` (the flags given;
     None = not given). Nested tables (``ppo``, ``elbo``, ``model``) merge key by key."""
-    if options.get("out") is None and not (file and "out" in load_section(
-            file, "finetune", FinetuneConfig)):
-        raise ValueError("finetune needs --out (or out = ... in the --config file)")
     return merge_options("finetune", FinetuneConfig, options, file,
-                         nested=("ppo", "elbo", "model"))
+                         nested=("ppo", "elbo", "model"), required=("out",))
 
 
 # -- the belief and the agent --------------------------------------------------------------------
