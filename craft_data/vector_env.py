@@ -18,6 +18,10 @@ starts the next one with ``reset()``, so that the random state saved between met
     step = venv.step(actions)                # StepResult: next obs, reward, ends, success
     venv.close()
 
+Stepping can be split into groups of environments whose steps overlap (``step_async`` a
+group, ``step_wait`` for the oldest one sent): while one group steps in the workers, the caller
+computes the next actions of another. :func:`pipelined_steps` runs a whole meta-episode so.
+
 ``RayVectorEnv`` is the same with Ray actors for workers (on the nodes of a cluster); both
 transports serve the commands with one :class:`EnvServer`.
 """
@@ -27,6 +31,8 @@ from __future__ import annotations
 import multiprocessing as mp
 import traceback
 import warnings
+from collections import deque
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -88,6 +94,7 @@ class MetaEpisodeEnv:
         self._raw_obs = obs
         obs = np.asarray(obs, np.float32).copy()
         obs[GOAL_SLICE] = 0.0
+        self._obs = obs  # the state to act in next (or, at a meta-episode's end, the last)
         return obs
 
     def _episode_reset(self) -> np.ndarray:
@@ -145,6 +152,17 @@ class MetaEpisodeEnv:
         return (next_obs, float(reward), bool(info["success"]), episode_end, meta_end, final,
                 self.task, self.variation, self.goal)
 
+    def play_scripted(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The rest of the meta-episode, every step by the task's scripted policy (as
+        ``step(None)``): (states acted in (T, S), rewards (T,), success (T,))."""
+        steps = (self.episodes_per_meta - self.episode) * self.max_steps - self.t
+        states = np.empty((steps, self._obs.shape[0]), np.float32)
+        rewards, success = np.empty(steps, np.float32), np.empty(steps, bool)
+        for k in range(steps):
+            states[k] = self._obs
+            _, rewards[k], success[k], *_ = self.step(None)
+        return states, rewards, success
+
 
 @dataclass
 class WorkerError:
@@ -159,8 +177,11 @@ def _serve(envs: list[MetaEpisodeEnv], command: str, payload):
         assignments = payload or [None] * len(envs)
         return [(e.reset(a), e.task, e.variation, e.goal)
                 for e, a in zip(envs, assignments, strict=True)]
-    if command == "step":
-        return [e.step(a) for e, a in zip(envs, payload, strict=True)]
+    if command == "step":  # payload: (positions of the environments to step, their actions)
+        positions, actions = payload
+        return [envs[p].step(a) for p, a in zip(positions, actions, strict=True)]
+    if command == "play_scripted":
+        return [e.play_scripted() for e in envs]
     if command == "get_rng":
         return [e.rng.bit_generator.state for e in envs]
     if command == "set_rng":
@@ -223,6 +244,9 @@ class MetaVectorEnv:
         self.max_steps, self.episodes_per_meta = max_steps, episodes_per_meta
         workers = min(workers, num_envs)
         self._slices = [list(range(num_envs))[w::workers] for w in range(workers)]
+        self._places = {i: (w, p) for w, indices in enumerate(self._slices)
+                        for p, i in enumerate(indices)}  # env: (its worker, place there)
+        self._pending: deque[tuple[np.ndarray, list[list[int]], object]] = deque()
         self._launch(list(tasks), episodes_per_meta, max_steps, seed)
         self.tasks = [""] * num_envs
         self.variations = np.zeros(num_envs, np.int64)
@@ -244,12 +268,21 @@ class MetaVectorEnv:
             self._pipes.append(parent)
             self._procs.append(proc)
 
+    def _send(self, command: str, payloads: dict[int, object]) -> object:
+        """Send ``command`` to the workers ``payloads`` names (worker index: its payload) and
+        return what :meth:`_receive` needs for their replies. A worker answers its commands in
+        the order sent, so several may be in flight."""
+        for w, payload in payloads.items():
+            self._pipes[w].send((command, payload))
+        return list(payloads)
+
+    def _receive(self, sent: object) -> list:
+        return _raise_errors([self._pipes[w].recv() for w in sent])
+
     def _request(self, command: str, payloads: list) -> list:
         """Send ``command`` to every worker (``payloads``: one each), then gather the replies:
         the workers run it at the same time."""
-        for pipe, payload in zip(self._pipes, payloads, strict=True):
-            pipe.send((command, payload))
-        return _raise_errors([pipe.recv() for pipe in self._pipes])
+        return self._receive(self._send(command, dict(enumerate(payloads))))
 
     def close(self) -> None:
         for pipe in self._pipes:
@@ -273,6 +306,7 @@ class MetaVectorEnv:
 
     def reset(self, assignments: list[Assignment] | None = None) -> np.ndarray:
         """New meta-episodes: drawn at random, or one ``Assignment`` per environment."""
+        self._check_idle("reset")
         if assignments is not None:
             self._check(assignments)
         items = self._gather(self._request("reset", [
@@ -282,6 +316,18 @@ class MetaVectorEnv:
         self.variations = np.array([v for _, _, v, _ in items])
         self.goals = np.stack([g for _, _, _, g in items])
         return np.stack([o for o, _, _, _ in items])
+
+    def discard_pending(self) -> None:
+        """Receive and drop the steps sent and not yet received."""
+        while self._pending:
+            try:
+                self.step_wait()
+            except RuntimeError:
+                pass
+
+    def _check_idle(self, what: str) -> None:
+        if self._pending:
+            raise RuntimeError(f"{what} with {len(self._pending)} steps sent and not received")
 
     def _check(self, assignments: list[Assignment]) -> None:
         if len(assignments) != self.num_envs:
@@ -297,22 +343,60 @@ class MetaVectorEnv:
         """Every environment steps with its row of ``actions`` (N, 4); None: with its task's
         MetaWorld scripted policy, shown the hidden goal, run beside the environment in its
         worker (no round trip of the goal, and the policies run in parallel)."""
-        if actions is None:
-            payloads = [[None] * len(indices) for indices in self._slices]
-        else:
+        self.step_async(actions)
+        return self.step_wait()
+
+    def step_async(self, actions: np.ndarray | None, envs: Sequence[int] | None = None) -> None:
+        """Send a step of the environments ``envs`` (all by default) with ``actions``
+        (len(envs), 4), or None as in :meth:`step`, without waiting for it. Steps of other
+        groups may be sent before this one is received."""
+        envs = np.arange(self.num_envs) if envs is None else np.asarray(envs, np.int64)
+        if actions is not None:
             actions = np.asarray(actions, np.float32)
-            payloads = [actions[indices] for indices in self._slices]
-        items = self._gather(self._request("step", payloads))
+            if actions.shape[0] != len(envs):
+                raise ValueError(f"step_async got {actions.shape[0]} actions for "
+                                 f"{len(envs)} environments")
+        rows: list[list[int]] = [[] for _ in self._slices]  # per worker: rows of envs
+        for row, i in enumerate(envs):
+            rows[self._places[int(i)][0]].append(row)
+        payloads = {w: ([self._places[int(envs[r])][1] for r in rs],
+                        [None] * len(rs) if actions is None else actions[rs])
+                    for w, rs in enumerate(rows) if rs}
+        self._pending.append((envs, rows, self._send("step", payloads)))
+
+    def step_wait(self) -> StepResult:
+        """The result of the oldest step sent by :meth:`step_async` and not yet received,
+        arrays in the order of its ``envs``."""
+        if not self._pending:
+            raise RuntimeError("step_wait without a step sent")
+        envs, rows, sent = self._pending.popleft()
+        items = [None] * len(envs)
+        for rs, reply in zip([rs for rs in rows if rs], self._receive(sent), strict=True):
+            for r, item in zip(rs, reply, strict=True):
+                items[r] = item
         (obs, reward, success, episode_end, meta_end, final, tasks, variations,
          goals) = zip(*items, strict=True)
-        self.tasks, self.variations = list(tasks), np.array(variations)
-        self.goals = np.stack(goals)
+        variations, goals = np.array(variations), np.stack(goals)
+        for k, i in enumerate(envs):
+            self.tasks[i] = tasks[k]
+        self.variations[envs], self.goals[envs] = variations, goals
         return StepResult(np.stack(obs), np.array(reward, np.float32), np.array(success),
                           np.array(episode_end), np.array(meta_end), np.stack(final),
-                          list(tasks), self.variations, self.goals)
+                          list(tasks), variations, goals)
+
+    def play_scripted(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The rest of every environment's meta-episode played by its task's scripted policy
+        in its worker, as ``step(None)`` would, in one round trip: (states acted in
+        (T, N, S), rewards (T, N), success (T, N)). For reference agents that need nothing
+        from the caller between steps."""
+        self._check_idle("play_scripted")
+        items = self._gather(self._request("play_scripted", [None] * len(self._slices)))
+        states, rewards, success = (np.stack(x, axis=1) for x in zip(*items, strict=True))
+        return states, rewards, success
 
     def rng_states(self) -> list[dict]:
         """Each environment's random state, to resume its draws (between meta-episodes)."""
+        self._check_idle("rng_states")
         return self._gather(self._request("get_rng", [None] * len(self._slices)))
 
     def set_rng_states(self, states: list[dict]) -> None:
@@ -343,11 +427,13 @@ class RayVectorEnv(MetaVectorEnv):
         self._actors = [server.remote(tasks_ref, indices, episodes_per_meta, max_steps, seed)
                         for indices in self._slices]
 
-    def _request(self, command: str, payloads: list) -> list:
-        refs = [actor.call.remote(command, payload)
-                for actor, payload in zip(self._actors, payloads, strict=True)]
+    def _send(self, command: str, payloads: dict[int, object]) -> object:
+        # an actor runs the calls of one caller in the order they were made
+        return [self._actors[w].call.remote(command, payload) for w, payload in payloads.items()]
+
+    def _receive(self, sent: object) -> list:
         try:
-            replies = self._ray.get(refs)
+            replies = self._ray.get(sent)
         except self._ray.exceptions.RayActorError as e:
             raise RuntimeError(f"an environment worker failed:\n{e}") from None
         return _raise_errors(replies)
@@ -356,3 +442,40 @@ class RayVectorEnv(MetaVectorEnv):
         for actor in self._actors:
             self._ray.kill(actor)
         self._actors = []
+
+
+# -- pipelined stepping ---------------------------------------------------------------------------
+
+def split_groups(num_envs: int, groups: int) -> list[np.ndarray]:
+    """The environments in ``groups`` contiguous runs (fewer when there are fewer
+    environments): with environment i in worker i mod W, each run spans the workers."""
+    return np.array_split(np.arange(num_envs), max(1, min(groups, num_envs)))
+
+
+def pipelined_steps(venv: MetaVectorEnv, steps: int, groups: list[np.ndarray],
+                    obs: np.ndarray,
+                    act: Callable[[int, int, np.ndarray], np.ndarray | None],
+                    observe: Callable[[int, int, StepResult], None]) -> None:
+    """``steps`` steps of every group of environments, the groups' steps overlapping.
+
+    ``act(g, t, obs_g)`` gives group g's actions for its step t (as ``step`` takes them), from
+    its states ``obs_g`` (len(groups[g]), S); ``observe(g, t, result)`` gets what the step gave.
+    While the workers step one group, ``act`` and ``observe`` run for the next, so neither the
+    environments nor the caller wait out the other's compute and the round trip between them
+    (one group: lockstep, as ``step``). ``obs`` is every environment's first state.
+
+        groups = split_groups(venv.num_envs, 2)
+        pipelined_steps(venv, T, groups, venv.reset(), act, observe)
+    """
+    try:
+        for g, envs in enumerate(groups):
+            venv.step_async(act(g, 0, obs[envs]), envs)
+        for t in range(steps):
+            for g, envs in enumerate(groups):
+                result = venv.step_wait()
+                observe(g, t, result)
+                if t + 1 < steps:
+                    venv.step_async(act(g, t + 1, result.obs), envs)
+    except BaseException:
+        venv.discard_pending()  # the replies still due, so that the workers stay usable
+        raise

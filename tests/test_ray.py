@@ -20,6 +20,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from conftest import REPO, invoke_craft, tiny_sizes
+from test_vector_env import STEP_FIELDS, lockstep_trace, pipelined_trace
 
 from craft_data.benchmarks import load_benchmark
 from craft_data.frames import data_files, read_columns
@@ -254,6 +255,18 @@ def env_trace(venv: MetaVectorEnv, steps: int = 14) -> list:
             trace.append(venv.reset() if t < 10 else venv.reset(
                 [Assignment(1, 2, seed=5), Assignment(0, 1), Assignment(1, 0, seed=7)]))
     return trace
+
+
+def test_ray_actors_step_groups_apart_as_local_processes_in_lockstep(ray_address, tasks):
+    actions = np.random.default_rng(1).uniform(-1, 1, (8, 3, 4)).astype(np.float32)
+    kwargs = dict(num_envs=3, workers=2, episodes_per_meta=2, max_steps=4, seed=2)
+    with MetaVectorEnv(tasks, **kwargs) as local:
+        expected = lockstep_trace(local, actions)
+    with RayVectorEnv(tasks, **kwargs) as remote:
+        got, _ = pipelined_trace(remote, actions, groups=2)
+    for a, b in zip(got, expected, strict=True):
+        for f in STEP_FIELDS:
+            assert np.array_equal(a[f], b[f]), f
 
 
 def test_ray_environment_actors_give_the_local_numbers(ray_address, tasks):

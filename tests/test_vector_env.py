@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from craft_data.benchmarks import load_benchmark
-from craft_data.vector_env import MetaVectorEnv
+from craft_data.vector_env import MetaVectorEnv, pipelined_steps, split_groups
 
 
 @pytest.fixture(scope="module")
@@ -79,3 +79,88 @@ def test_goals_are_reported_beside_the_goal_free_observation(tasks):
     goals = np.stack(goals)  # (steps, N, 3): the variation's goal, for records only
     assert np.all(np.abs(goals).sum(-1) > 0)
     assert np.allclose(goals, goals[:1])  # one variation per meta-episode
+
+
+STEP_FIELDS = ("obs", "reward", "success", "episode_end", "meta_end", "final_obs", "tasks",
+               "variations", "goals")
+
+
+def lockstep_trace(venv: MetaVectorEnv, actions: np.ndarray) -> list[dict]:
+    """Each step's results, every environment at once (``step``)."""
+    venv.reset()
+    trace = []
+    for a in actions:
+        step = venv.step(a)
+        trace.append({f: np.asarray(getattr(step, f)) for f in STEP_FIELDS})
+    return trace
+
+
+def pipelined_trace(venv: MetaVectorEnv, actions: np.ndarray, groups: int) -> list[dict]:
+    """The same with ``pipelined_steps`` over ``groups`` groups, put back in env order, and
+    the order in which the groups acted and were observed."""
+    obs = venv.reset()
+    split = split_groups(venv.num_envs, groups)
+    trace = [{f: [None] * venv.num_envs for f in STEP_FIELDS} for _ in actions]
+    calls = []
+
+    def act(g, t, group_obs):
+        calls.append(("act", g, t))
+        expected = obs[split[g]] if t == 0 else [trace[t - 1]["obs"][i] for i in split[g]]
+        assert np.array_equal(group_obs, np.stack(expected))  # the states its last step gave
+        return actions[t][split[g]]
+
+    def observe(g, t, step):
+        calls.append(("observe", g, t))
+        for f in STEP_FIELDS:
+            for k, i in enumerate(split[g]):
+                trace[t][f][i] = getattr(step, f)[k]
+
+    pipelined_steps(venv, len(actions), split, obs, act, observe)
+    return [{f: np.asarray(v) for f, v in row.items()} for row in trace], calls
+
+
+@pytest.mark.parametrize("groups", [2, 3])
+def test_groups_stepped_apart_give_the_lockstep_results(tasks, groups):
+    actions = np.random.default_rng(0).uniform(-1, 1, (14, 3, 4)).astype(np.float32)
+    kwargs = dict(num_envs=3, workers=2, episodes_per_meta=2, max_steps=7, seed=3)
+    with MetaVectorEnv(tasks, **kwargs) as venv:
+        expected = lockstep_trace(venv, actions)
+        goals = venv.goals.copy()
+    with MetaVectorEnv(tasks, **kwargs) as venv:
+        got, calls = pipelined_trace(venv, actions, groups)
+        assert np.array_equal(venv.goals, goals)  # the env's own record of each env's state
+    for a, b in zip(got, expected, strict=True):
+        for f in STEP_FIELDS:
+            assert np.array_equal(a[f], b[f]), f
+    # group g acts for step t+1 as soon as its step t is observed, before the next group's
+    # step t is received: while one group steps, the caller works on the other
+    assert calls[:groups] == [("act", g, 0) for g in range(groups)]
+    assert calls[groups:groups + 3] == [("observe", 0, 0), ("act", 0, 1), ("observe", 1, 0)]
+    assert len(calls) == 2 * 14 * groups and calls[-1] == ("observe", groups - 1, 13)
+
+
+def test_steps_sent_apart_are_received_in_order_and_checked(tasks):
+    with MetaVectorEnv(tasks, num_envs=3, workers=2, episodes_per_meta=1, max_steps=4) as venv:
+        venv.reset()
+        with pytest.raises(RuntimeError, match="without a step sent"):
+            venv.step_wait()
+        with pytest.raises(ValueError, match="2 actions for 1 environments"):
+            venv.step_async(np.zeros((2, 4)), [0])
+        venv.step_async(np.zeros((1, 4)), [2])
+        venv.step_async(np.zeros((2, 4)), [1, 0])
+        with pytest.raises(RuntimeError, match="reset with 2 steps sent"):
+            venv.reset()
+        assert venv.step_wait().obs.shape == (1, 39)
+        assert venv.step_wait().obs.shape == (2, 39)
+
+        def act(g, t, group_obs):  # fails in the middle of a meta-episode
+            if t == 2:
+                raise KeyboardInterrupt
+            return np.zeros((len(group_obs), 4))
+
+        with pytest.raises(KeyboardInterrupt):
+            pipelined_steps(venv, 4, split_groups(3, 2), venv.reset(), act,
+                            lambda g, t, step: None)
+        # the replies still due were taken: the workers answer the next command
+        assert venv.reset().shape == (3, 39)
+        assert venv.step(np.zeros((3, 4))).obs.shape == (3, 39)
