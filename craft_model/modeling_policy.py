@@ -43,6 +43,9 @@ class RunningNorm(nn.Module):
         return y.clamp(-self.clip, self.clip)
 
 
+_LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
+
+
 def _layer(i: int, o: int, gain: float = math.sqrt(2)) -> nn.Linear:
     layer = nn.Linear(i, o)
     nn.init.orthogonal_(layer.weight, gain)
@@ -106,10 +109,15 @@ class ActorCritic(nn.Module):
     @torch.no_grad()
     def act(self, state: Tensor, belief: Tensor | None, deterministic: bool = False
             ) -> tuple[Tensor, Tensor, Tensor]:
-        """(action, log-prob, value); the env clips the action to its bounds."""
-        dist = self.distribution(state, belief)
-        action = dist.mean if deterministic else dist.sample()
-        return action, dist.log_prob(action).sum(-1), self.value(state, belief)
+        """(action, log-prob, value); the env clips the action to its bounds. Called once per
+        rollout step: the inputs are normalised once and the Gaussian written out, without
+        ``torch.distributions``' argument checks (half the cost at a rollout's batch sizes)."""
+        s, b = self._inputs(state, belief)
+        mean = self.actor(s, b)
+        std = self.log_std.exp()
+        action = mean if deterministic else mean + std * torch.randn_like(mean)
+        logprob = (-0.5 * ((action - mean) / std).pow(2) - self.log_std - _LOG_SQRT_2PI).sum(-1)
+        return action, logprob, self.critic(s, b).squeeze(-1)
 
     def evaluate(self, state: Tensor, belief: Tensor | None, action: Tensor
                  ) -> tuple[Tensor, Tensor, Tensor]:

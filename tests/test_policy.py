@@ -36,6 +36,19 @@ def test_actor_critic_shapes_and_log_probs():
     assert plain.act(state, None)[0].shape == (7, 4)
 
 
+def test_sampled_actions_follow_the_policy_gaussian():
+    torch.manual_seed(0)
+    policy = ActorCritic(PolicyConfig(state_dim=39, action_dim=4, init_log_std=-0.5))
+    state = torch.randn(1, 39).expand(20_000, 39)
+    action, logp, _ = policy.act(state, None)
+    dist = policy.distribution(state[:1], None)
+    torch.testing.assert_close(action.mean(0), dist.mean[0], atol=0.02, rtol=0)
+    torch.testing.assert_close(action.std(0), dist.stddev[0], atol=0.01, rtol=0)
+    torch.testing.assert_close(logp, dist.log_prob(action).sum(-1), atol=1e-5, rtol=1e-5)
+    mean_action = policy.act(state[:3], None, deterministic=True)[0]
+    torch.testing.assert_close(mean_action, dist.mean.detach().expand(3, 4))
+
+
 def test_no_policy_gradient_reaches_the_belief():
     torch.manual_seed(0)
     belief_model = build_belief("craft", state_dim=6, **tiny_sizes("craft"))
