@@ -262,6 +262,10 @@ def finetune(
         10,
     max_steps: Annotated[int, typer.Option(help="H: steps per episode.")] = 500,
     workers: Annotated[int, typer.Option(help="Environment processes (0: one per core).")] = 0,
+    step_groups: Annotated[int, typer.Option(
+        help="Groups of environments whose steps overlap, so that the environments and this "
+             "process do not wait for each other (1: all in lockstep; see docs/scaling.md for "
+             "when 2 pays).")] = 1,
     backend: Annotated[str, typer.Option(
         help="Environment workers: local processes, or ray actors (the learner stays here).")] =
         "local",
@@ -299,7 +303,7 @@ def finetune(
     values = dict(out=out, belief=belief, belief_init=belief_init, belief_mode=belief_mode,
                   benchmark=benchmark, variations=variations, frames=frames, num_envs=num_envs,
                   episodes_per_meta=episodes_per_meta, max_steps=max_steps, workers=workers,
-                  backend=backend, ray_address=ray_address,
+                  step_groups=step_groups, backend=backend, ray_address=ray_address,
                   seed=seed, device=device, belief_kv_dtype=belief_kv_dtype,
                   eval_every=eval_every,
                   eval_variations=eval_variations,
@@ -397,6 +401,9 @@ def evaluate(
         None,
     num_envs: Annotated[int, typer.Option(help="Meta-episodes played at once.")] = 30,
     workers: Annotated[int, typer.Option(help="Environment processes (0: one per core).")] = 0,
+    step_groups: Annotated[int, typer.Option(
+        help="Groups of environments whose steps overlap, so that the environments and this "
+             "process do not wait for each other (1: all in lockstep).")] = 2,
     backend: Annotated[str, typer.Option(
         help="Environment workers: local processes, or ray actors (the learner stays here).")] =
         "local",
@@ -420,7 +427,7 @@ def evaluate(
         out=out, run=run, agent=agent, benchmark=benchmark, split=split,
         variations=variations, episodes_per_meta=episodes_per_meta, max_steps=max_steps,
         benchmark_seed=benchmark_seed, seed=seed, num_envs=num_envs, workers=workers,
-        backend=backend, ray_address=ray_address, device=device,
+        step_groups=step_groups, backend=backend, ray_address=ray_address, device=device,
         belief_kv_dtype=belief_kv_dtype, official=official,
         official_scale=parse_overrides(official_scale or [], "--official-scale"))
     given = given_options(ctx, config, values)

@@ -29,6 +29,7 @@ successes) and ``config.json``.
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import time
@@ -48,7 +49,13 @@ from craft_data.benchmarks import (
     validate_benchmark,
 )
 from craft_data.rollout import ACTION_DIM, GOAL_SLICE, STATE_DIM
-from craft_data.vector_env import Assignment, MetaVectorEnv
+from craft_data.vector_env import (
+    Assignment,
+    MetaVectorEnv,
+    StepResult,
+    pipelined_steps,
+    split_groups,
+)
 from craft_model import BeliefModel
 from craft_model.modeling_policy import ActorCritic
 from pipelines.cluster import check_backend, make_vector_env
@@ -56,6 +63,7 @@ from pipelines.finetune import (
     POLICY_CONFIG,
     POLICY_WEIGHTS,
     TRAINER_STATE,
+    BeliefTracker,
     kv_dtype,
     load_policy,
     torch_threads,
@@ -118,6 +126,7 @@ class EvaluateConfig:
     seed: int = 0  # the resets of every meta-episode, the random agent's actions
     num_envs: int = 30  # meta-episodes played at once (more: fewer round trips per frame)
     workers: int = 0  # environment processes; 0: one per core
+    step_groups: int = 2  # groups of environments whose steps overlap (1: lockstep)
     backend: str = "local"  # environment workers: local processes, or ray actors
     ray_address: str | None = None  # ray: auto, HOST:PORT, or None (a local instance)
     device: str = "auto"
@@ -159,7 +168,7 @@ class EvaluateConfig:
         if not 1 <= self.variations <= VARIATIONS_PER_TASK:
             raise ValueError(f"--variations must be in 1..{VARIATIONS_PER_TASK}, "
                              f"got {self.variations}")
-        for name in ("episodes_per_meta", "max_steps", "num_envs"):
+        for name in ("episodes_per_meta", "max_steps", "num_envs", "step_groups"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1, "
                                  f"got {getattr(self, name)}")
@@ -273,7 +282,8 @@ class Actor(Protocol):
     """What plays a batch of meta-episodes: ``begin`` new ones, then, each step, ``act`` on the
     states and ``observe`` what the step gave (the reward of arriving at the next state and
     whether it starts an episode). ``act`` returning None lets each environment's scripted
-    policy act (``MetaVectorEnv.step(None)``)."""
+    policy act (``MetaVectorEnv.step(None)``). :func:`play` steps groups of environments apart,
+    each with a shallow copy of the actor: ``begin`` sets all of a batch's state."""
 
     def begin(self, seeds: list[int]) -> None: ...
 
@@ -294,36 +304,35 @@ class PolicyActor:
         self.last_belief: np.ndarray | None = None  # (N, 2L) the belief of the last act
 
     def begin(self, seeds: list[int]) -> None:
-        n = len(seeds)
-        if self.belief is not None:
-            self.cache = self.belief.start(n, kv_dtype=self.kv_dtype)  # a new context per
-            # meta-episode
-        self.arrival = torch.zeros(n, device=self.device)
-        self.reset = torch.ones(n, dtype=torch.bool, device=self.device)
-        self.prev_action = torch.zeros(n, ACTION_DIM, device=self.device)
+        if self.belief is not None:  # a new context per meta-episode
+            self.tracker = BeliefTracker(self.belief, len(seeds), self.device, self.kv_dtype)
+        self.executed = torch.zeros(len(seeds), ACTION_DIM, device=self.device)
 
     def act(self, states: np.ndarray, goals: np.ndarray | None, tasks: list[str]
             ) -> np.ndarray:
         s = torch.from_numpy(np.ascontiguousarray(states, np.float32)).to(self.device)
         b = None
         if self.belief is not None:
-            mu, std = self.belief.step(self.cache, s, self.arrival, self.reset,
-                                       self.prev_action if self.belief.uses_actions else None)
-            b = torch.cat([mu, std], dim=-1)
+            b = self.tracker.step(s)
             self.last_belief = b.cpu().numpy()
         action, _, _ = self.agent.act(s, b, deterministic=True)
-        self.prev_action = action.clamp(-1.0, 1.0)  # what the environment executes
-        return self.prev_action.cpu().numpy()
+        self.executed = action.clamp(-1.0, 1.0)  # what the environment executes
+        return self.executed.cpu().numpy()
 
     def observe(self, rewards: np.ndarray, episode_starts: np.ndarray) -> None:
-        self.arrival = torch.from_numpy(np.asarray(rewards, np.float32)).to(self.device)
-        self.reset = torch.from_numpy(np.asarray(episode_starts, bool)).to(self.device)
+        if self.belief is not None:
+            self.tracker.observe(rewards, episode_starts, self.executed)
 
 
 class ScriptedActor:
     """MetaWorld's scripted policy of each task, shown the hidden goal (an upper bound). It runs
-    beside each environment, in its worker (``MetaVectorEnv.step(None)``): that is where the
-    goal is, and the policies of all environments then run in parallel."""
+    beside each environment, in its worker: that is where the goal is, and the policies of all
+    environments then run in parallel. With ``in_workers`` (the default) :func:`play` has each
+    worker play its whole meta-episodes (``MetaVectorEnv.play_scripted``, one round trip per
+    meta-episode); without, one ``step(None)`` per step, as a policy's steps go."""
+
+    def __init__(self, in_workers: bool = True) -> None:
+        self.in_workers = in_workers
 
     def begin(self, seeds: list[int]) -> None:
         pass
@@ -373,25 +382,40 @@ class Played:
     variations: np.ndarray  # (N,)
 
 
-def play(venv: MetaVectorEnv, actor: Actor, assignments: list[Assignment]) -> Played:
-    """One meta-episode in every environment of ``venv``, on the assigned variations."""
+def play(venv: MetaVectorEnv, actor: Actor, assignments: list[Assignment],
+         step_groups: int = 1) -> Played:
+    """One meta-episode in every environment of ``venv``, on the assigned variations, the
+    environments in ``step_groups`` groups whose steps overlap (``pipelined_steps``)."""
     N, T = venv.num_envs, venv.episodes_per_meta * venv.max_steps
     obs = venv.reset(assignments)
     tasks, variations = list(venv.tasks), venv.variations.copy()
-    actor.begin([a.seed for a in assignments])
+    if isinstance(actor, ScriptedActor) and actor.in_workers:
+        states, rewards, success = venv.play_scripted()
+        return Played(states, rewards, success, None, tasks, variations)
+    groups = split_groups(N, step_groups)
+    actors = [copy.copy(actor) for _ in groups]
+    for a, envs in zip(actors, groups, strict=True):
+        a.begin([assignments[i].seed for i in envs])
     states = np.empty((T, N, STATE_DIM), np.float32)
     rewards, success = np.empty((T, N), np.float32), np.empty((T, N), bool)
     beliefs = None
-    for t in range(T):
-        actions = actor.act(obs, venv.goals, tasks)
-        if getattr(actor, "last_belief", None) is not None:
+
+    def act(g: int, t: int, group_obs: np.ndarray) -> np.ndarray | None:
+        nonlocal beliefs
+        envs = groups[g]
+        actions = actors[g].act(group_obs, venv.goals[envs], [tasks[i] for i in envs])
+        if getattr(actors[g], "last_belief", None) is not None:
             if beliefs is None:
-                beliefs = np.empty((T, N, actor.last_belief.shape[-1]), np.float32)
-            beliefs[t] = actor.last_belief
-        step = venv.step(actions)
-        states[t], rewards[t], success[t] = obs, step.reward, step.success
-        actor.observe(step.reward, step.episode_end)
-        obs = step.obs
+                beliefs = np.empty((T, N, actors[g].last_belief.shape[-1]), np.float32)
+            beliefs[t, envs] = actors[g].last_belief
+        states[t, envs] = group_obs
+        return actions
+
+    def observe(g: int, t: int, step: StepResult) -> None:
+        rewards[t, groups[g]], success[t, groups[g]] = step.reward, step.success
+        actors[g].observe(step.reward, step.episode_end)
+
+    pipelined_steps(venv, T, groups, obs, act, observe)
     return Played(states, rewards, success, beliefs, tasks, variations)
 
 
@@ -427,8 +451,8 @@ def meta_episode_seed(seed: int, task: TaskVariations, variation: int) -> int:
 
 
 def play_all(venv: MetaVectorEnv, actor: Actor, tasks: list[TaskVariations],
-             variations: int, seed: int, progress: FrameProgress | None = None
-             ) -> list[MetaEpisodeResult]:
+             variations: int, seed: int, progress: FrameProgress | None = None,
+             step_groups: int = 1) -> list[MetaEpisodeResult]:
     """The first ``variations`` variations of every task, ``venv.num_envs`` at a time.
 
     Environment k plays the k-th contiguous run of the (task, variation) list, so that it
@@ -449,7 +473,7 @@ def play_all(venv: MetaVectorEnv, actor: Actor, tasks: list[TaskVariations],
         played = play(venv, actor, [Assignment(pairs[j][0], pairs[j][1],
                                                meta_episode_seed(seed, tasks[pairs[j][0]],
                                                                  pairs[j][1]))
-                                    for j in padded])
+                                    for j in padded], step_groups)
         returns = played.rewards.reshape(n_H, H, N).sum(1)  # (n_H, N)
         succeeded = played.success.reshape(n_H, H, N).any(1)
         for k, j in enumerate(batch):
@@ -500,7 +524,8 @@ def summarize(results: list[MetaEpisodeResult]) -> dict:
 
 def evaluate_policy(venv: MetaVectorEnv, tasks: list[TaskVariations], agent: ActorCritic,
                     belief: BeliefModel | None, device: torch.device, variations: int,
-                    seed: int, kv_dtype: torch.dtype | None = None) -> dict:
+                    seed: int, kv_dtype: torch.dtype | None = None, step_groups: int = 1
+                    ) -> dict:
     """The evaluation of a policy in training (``craft finetune --eval-every``): per split,
     the means of :func:`summarize` and each task's success and return.
 
@@ -512,7 +537,7 @@ def evaluate_policy(venv: MetaVectorEnv, tasks: list[TaskVariations], agent: Act
     try:
         with torch_threads(1):
             results = play_all(venv, PolicyActor(agent, belief, device, kv_dtype), tasks,
-                               variations, seed)
+                               variations, seed, step_groups=step_groups)
     finally:
         agent.train(was_training)
     summary = summarize(results)
@@ -642,7 +667,8 @@ def evaluate(config: EvaluateConfig) -> dict:
                                          "tasks": task_keys(tasks)})
         with FrameProgress(frames, 0, config.episodes_per_meta, config.show_progress,
                            "evaluate") as bar, torch_threads(1):
-            results = play_all(venv, actor, tasks, config.variations, config.seed, bar)
+            results = play_all(venv, actor, tasks, config.variations, config.seed, bar,
+                               config.step_groups)
     wall = time.perf_counter() - tick
     report = summarize(results)
     report["config"] = {**config.to_json(), "device": str(device), **checkpoint_info(config)}

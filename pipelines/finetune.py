@@ -39,7 +39,7 @@ from craft_data.collection_store import CollectionStore, collection_status
 from craft_data.contexts import ContextData, load_contexts, sample_windows
 from craft_data.lerobot_io import collection_features, silence_lerobot_logging
 from craft_data.rollout import ACTION_DIM, STATE_DIM
-from craft_data.vector_env import MetaVectorEnv
+from craft_data.vector_env import MetaVectorEnv, StepResult, pipelined_steps, split_groups
 from craft_model import MODEL_TYPES, BeliefModel, build_belief, load_belief, save_belief
 from craft_model.configuration_policy import PolicyConfig
 from craft_model.modeling_policy import ActorCritic
@@ -105,6 +105,7 @@ class FinetuneConfig:
     episodes_per_meta: int = 10  # n_H
     max_steps: int = 500  # H, MetaWorld's horizon
     workers: int = 0  # environment processes; 0: one per core
+    step_groups: int = 1  # groups of environments whose steps overlap (1: lockstep)
     backend: str = "local"  # environment workers: local processes, or ray actors
     ray_address: str | None = None  # ray: auto, HOST:PORT, or None (a local instance)
     seed: int = 0  # environments, policy sampling, minibatches, ELBO draws
@@ -146,7 +147,7 @@ class FinetuneConfig:
         validate_benchmark(self.benchmark, "train")
         check_backend(self.backend, self.ray_address)
         for name in ("num_envs", "episodes_per_meta", "max_steps", "checkpoint_every",
-                     "variations"):
+                     "variations", "step_groups"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1, "
                                  f"got {getattr(self, name)}")
@@ -271,12 +272,45 @@ class Rollout:
         return self.rewards.size
 
 
+class BeliefTracker:
+    """A belief's incremental context over a batch of meta-episodes, with the alignment of
+    ``craft_model.modeling_belief``: each state is stepped with the reward of arriving in it,
+    whether it starts an episode, and (models that use them) the action executed before it.
+
+        tracker = BeliefTracker(belief, n, device)   # a cleared context: new meta-episodes
+        b = tracker.step(states)                     # (n, 2L) (mu, sigma) at these states
+        tracker.observe(rewards, episode_ends, executed_actions)
+    """
+
+    def __init__(self, belief: BeliefModel, n: int, device: torch.device,
+                 kv_dtype: torch.dtype | None = None) -> None:
+        self.belief, self.device = belief, device
+        self.cache = belief.start(n, kv_dtype=kv_dtype)
+        self.arrival = torch.zeros(n, device=device)
+        self.reset = torch.ones(n, dtype=torch.bool, device=device)
+        self.prev_action = torch.zeros(n, ACTION_DIM, device=device)
+
+    def step(self, states: torch.Tensor) -> torch.Tensor:
+        mu, std = self.belief.step(self.cache, states, self.arrival, self.reset,
+                                   self.prev_action if self.belief.uses_actions else None)
+        return torch.cat([mu, std], dim=-1)
+
+    def observe(self, rewards: np.ndarray, episode_ends: np.ndarray,
+                actions: torch.Tensor) -> None:
+        """What the step from the last stepped states gave; ``actions``: as executed."""
+        self.arrival = torch.from_numpy(np.asarray(rewards, np.float32)).to(self.device)
+        self.reset = torch.from_numpy(np.asarray(episode_ends, bool)).to(self.device)
+        self.prev_action = actions
+
+
 def run_meta_episode(venv: MetaVectorEnv, agent: ActorCritic, belief: BeliefModel | None,
                      device: torch.device, deterministic: bool = False,
-                     kv_dtype: torch.dtype | None = None) -> Rollout:
+                     kv_dtype: torch.dtype | None = None, step_groups: int = 1) -> Rollout:
     """Act for one meta-episode in every environment (Algorithm 1: step, observe, act).
 
-    The belief's cache lives for this meta-episode only: a new ``start`` is a cleared context.
+    The environments step in ``step_groups`` groups whose steps overlap
+    (``craft_data.vector_env.pipelined_steps``), each with its own belief context; a context
+    lives for this meta-episode only: a new ``BeliefTracker`` is a cleared one.
     """
     N, T = venv.num_envs, venv.episodes_per_meta * venv.max_steps
     obs = venv.reset()
@@ -286,41 +320,46 @@ def run_meta_episode(venv: MetaVectorEnv, agent: ActorCritic, belief: BeliefMode
     actions = np.empty((T, N, ACTION_DIM), np.float32)
     logprobs, values, rewards = (np.empty((T, N), np.float32) for _ in range(3))
     success, episode_end = np.empty((T, N), bool), np.empty((T, N), bool)
-    beliefs = None
+    final_obs = np.empty((N, STATE_DIM), np.float32)
+    groups = split_groups(N, step_groups)
+    beliefs, trackers = None, []
     if belief is not None:
         beliefs = np.empty((T, N, 2 * belief.config.latent_dim), np.float32)
-        cache = belief.start(N, kv_dtype=kv_dtype)
-        arrival = torch.zeros(N, device=device)
-        reset = torch.ones(N, dtype=torch.bool, device=device)
-        prev_action = torch.zeros(N, ACTION_DIM, device=device)
-    goal = venv.goals
-    b = None
-    for t in range(T):
-        s = torch.from_numpy(obs).to(device)
-        if belief is not None:
-            mu, std = belief.step(cache, s, arrival, reset,
-                                  prev_action if belief.uses_actions else None)
-            b = torch.cat([mu, std], dim=-1)
-            beliefs[t] = b.cpu().numpy()
+        trackers = [BeliefTracker(belief, len(envs), device, kv_dtype) for envs in groups]
+    executed: list[torch.Tensor | None] = [None] * len(groups)
+
+    def act(g: int, t: int, group_obs: np.ndarray) -> np.ndarray:
+        envs = groups[g]
+        s = torch.from_numpy(group_obs).to(device)
+        b = None
+        if trackers:
+            b = trackers[g].step(s)
+            beliefs[t, envs] = b.cpu().numpy()
         action, logprob, value = agent.act(s, b, deterministic=deterministic)
         action_np = action.cpu().numpy()
-        step = venv.step(action_np)
-        states[t], goals[t], actions[t] = obs, goal, action_np
-        logprobs[t], values[t] = logprob.cpu().numpy(), value.cpu().numpy()
-        rewards[t], success[t], episode_end[t] = step.reward, step.success, step.episode_end
-        if belief is not None:
-            arrival = torch.from_numpy(step.reward).to(device)
-            reset = torch.from_numpy(step.episode_end).to(device)
-            prev_action = action.clamp(-1.0, 1.0)  # what the environment executed
-        obs, goal = step.obs, step.goals
+        states[t, envs], goals[t, envs], actions[t, envs] = group_obs, venv.goals[envs], action_np
+        logprobs[t, envs], values[t, envs] = logprob.cpu().numpy(), value.cpu().numpy()
+        executed[g] = action.clamp(-1.0, 1.0)  # what the environment executes
+        return action_np
+
+    def observe(g: int, t: int, step: StepResult) -> None:
+        envs = groups[g]
+        rewards[t, envs], success[t, envs] = step.reward, step.success
+        episode_end[t, envs], final_obs[envs] = step.episode_end, step.final_obs
+        if trackers:
+            trackers[g].observe(step.reward, step.episode_end, executed[g])
+
+    pipelined_steps(venv, T, groups, obs, act, observe)
     # the meta-episode's end is a truncation: bootstrap with V(s_T, belief at s_T)
-    s = torch.from_numpy(step.final_obs).to(device)
-    if belief is not None:
-        mu, std = belief.step(cache, s, arrival, torch.zeros_like(reset),
-                              prev_action if belief.uses_actions else None)
-        b = torch.cat([mu, std], dim=-1)
-    with torch.no_grad():
-        bootstrap = agent.value(s, b).cpu().numpy()
+    bootstrap = np.empty(N, np.float32)
+    for g, envs in enumerate(groups):
+        s = torch.from_numpy(final_obs[envs]).to(device)
+        b = None
+        if trackers:
+            trackers[g].reset = torch.zeros_like(trackers[g].reset)  # s_T is no new episode
+            b = trackers[g].step(s)
+        with torch.no_grad():
+            bootstrap[envs] = agent.value(s, b).cpu().numpy()
     return Rollout(states, goals, beliefs, actions, logprobs, values, rewards, success,
                    episode_end, bootstrap, tasks, variations)
 
@@ -645,7 +684,7 @@ def evaluate_agent(config: FinetuneConfig, eval_envs: dict[str, MetaVectorEnv],
                                            config.backend, config.ray_address)
     summary = evaluate_policy(eval_envs["all"], tasks, agent, belief, device,
                               config.eval_variations, config.seed + 10_000,
-                              kv_dtype(config.belief_kv_dtype))
+                              kv_dtype(config.belief_kv_dtype), config.step_groups)
     return {f"eval_{split}_{k}": v for split, stats in summary.items()
             for k, v in stats.items() if k != "tasks"}
 
@@ -722,7 +761,8 @@ def _train(config: FinetuneConfig, run: Path, learner: Learner, venv: MetaVector
             tick = time.perf_counter()
             with torch_threads(1):
                 rollout = run_meta_episode(venv, agent, belief, device,
-                                           kv_dtype=kv_dtype(config.belief_kv_dtype))
+                                           kv_dtype=kv_dtype(config.belief_kv_dtype),
+                                           step_groups=config.step_groups)
             rollout_s = time.perf_counter() - tick
             record: dict = {"step": update, "frames": learner.frames + rollout.frames}
             stats = episode_stats(rollout, config.episodes_per_meta)

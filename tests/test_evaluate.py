@@ -21,6 +21,7 @@ from pipelines.evaluate import (
     OfficialScale,
     PolicyActor,
     RandomActor,
+    ScriptedActor,
     evaluate,
     format_report,
     load_policy,
@@ -192,7 +193,8 @@ def test_a_finetuned_run_is_evaluated_from_its_directory(tiny_run, tmp_path):
     assert "`" + str(tiny_run) + "`" in (tmp_path / "report" / "report.md").read_text()
 
 
-def test_belief_context_spans_each_evaluated_meta_episode(tiny_run):
+@pytest.mark.parametrize("step_groups", [1, 2])
+def test_belief_context_spans_each_evaluated_meta_episode(tiny_run, step_groups):
     agent, belief = load_policy(tiny_run, CPU)
     assert belief is not None
     tasks = list(load_benchmark("reach-v3", "train", 3, 0))
@@ -200,8 +202,8 @@ def test_belief_context_spans_each_evaluated_meta_episode(tiny_run):
     with MetaVectorEnv(tasks, num_envs=2, workers=1, episodes_per_meta=3, max_steps=6) as venv:
         with pytest.raises(ValueError, match="outside"):
             venv.reset([Assignment(0, 0), Assignment(0, 3)])  # reach has 3 variations here
-        batches = [play(venv, actor, [Assignment(0, v, seed=v), Assignment(0, v + 1, seed=9)])
-                   for v in (0, 1)]
+        batches = [play(venv, actor, [Assignment(0, v, seed=v), Assignment(0, v + 1, seed=9)],
+                        step_groups) for v in (0, 1)]
     resets = torch.zeros(2, 18, dtype=torch.bool)
     resets[:, ::6] = True
     for played in batches:
@@ -328,3 +330,20 @@ def test_bad_input_is_one_line_and_exit_2_before_any_env(tiny_run, tmp_path):
     assert result.exit_code == 2 and "not empty" in result.stderr
     with pytest.raises(ValueError, match="num_evals must be an integer"):
         OfficialScale(num_evals=0)
+
+
+def test_scripted_meta_episodes_played_in_the_workers_equal_stepped_ones():
+    tasks = [*load_benchmark("reach-v3", "train", 2, 0), *load_benchmark("push-v3", "train", 2, 0)]
+    assignments = [Assignment(0, 1, seed=3), Assignment(1, 0, seed=4), Assignment(1, 1, seed=5)]
+    with MetaVectorEnv(tasks, num_envs=3, workers=2, episodes_per_meta=2, max_steps=40) as venv:
+        whole = play(venv, ScriptedActor(), assignments)
+        stepped = [play(venv, ScriptedActor(in_workers=False), assignments, groups)
+                    for groups in (1, 2)]
+        again = play(venv, ScriptedActor(), assignments)
+    assert whole.states.shape == (80, 3, 39) and np.all(whole.states[:, :, 36:] == 0)
+    for other in (*stepped, again):
+        for name in ("states", "rewards", "success"):
+            assert np.array_equal(getattr(whole, name), getattr(other, name)), name
+        assert other.tasks == whole.tasks and np.array_equal(other.variations, whole.variations)
+    assert whole.tasks == ["reach-v3", "push-v3", "push-v3"]
+    assert not np.allclose(whole.rewards[:, 1], whole.rewards[:, 2])  # two push variations

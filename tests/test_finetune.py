@@ -44,15 +44,16 @@ def reach_tasks():
     return list(load_benchmark("reach-v3", "train", 5, 0))
 
 
-def test_belief_context_spans_the_meta_episode_and_is_cleared_after(reach_tasks):
+@pytest.mark.parametrize("step_groups", [1, 2])
+def test_belief_context_spans_the_meta_episode_and_is_cleared_after(reach_tasks, step_groups):
     belief = tiny_belief()
     agent = build_agent(belief)
-    with MetaVectorEnv(reach_tasks, num_envs=2, workers=1, episodes_per_meta=3,
+    with MetaVectorEnv(reach_tasks, num_envs=3, workers=2, episodes_per_meta=3,
                        max_steps=8) as venv:
-        first = run_meta_episode(venv, agent, belief, CPU)
-        second = run_meta_episode(venv, agent, belief, CPU)
+        first = run_meta_episode(venv, agent, belief, CPU, step_groups=step_groups)
+        second = run_meta_episode(venv, agent, belief, CPU, step_groups=step_groups)
     T = 24
-    resets = torch.zeros(2, T, dtype=torch.bool)
+    resets = torch.zeros(3, T, dtype=torch.bool)
     resets[:, ::8] = True
     for rollout in (first, second):
         states = torch.from_numpy(rollout.states).transpose(0, 1)  # (N, T, S)
@@ -66,6 +67,23 @@ def test_belief_context_spans_the_meta_episode_and_is_cleared_after(reach_tasks)
         # ... and a fresh one for the next meta-episode: the prior at its first state
         assert torch.all(stepped[:, 0, :5] == 0) and torch.all(stepped[:, 0, 5:] == 1)
     assert not np.allclose(first.beliefs[1:], 0)
+
+
+def test_groups_stepped_apart_roll_out_what_lockstep_does(reach_tasks):
+    belief = tiny_belief("varibad")  # a model that reads the executed actions too
+    agent = build_agent(belief)
+    rollouts = []
+    for groups in (1, 2):
+        with MetaVectorEnv(reach_tasks, num_envs=4, workers=2, episodes_per_meta=2,
+                           max_steps=6, seed=1) as venv:
+            rollouts.append(run_meta_episode(venv, agent, belief, CPU, deterministic=True,
+                                             step_groups=groups))
+    lockstep, piped = rollouts
+    for name in ("states", "goals", "rewards", "success", "episode_end", "bootstrap_value",
+                 "beliefs", "actions", "values"):
+        np.testing.assert_allclose(getattr(piped, name), getattr(lockstep, name), atol=1e-5,
+                                   err_msg=name)
+    assert piped.tasks == lockstep.tasks
 
 
 def test_no_ppo_gradient_reaches_the_belief(reach_tasks):
