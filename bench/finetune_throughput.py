@@ -5,7 +5,9 @@
 Times, in one run and for the same environments (ML-10's training tasks, meta-episodes of
 n_H x 500 steps, 2 environment processes):
 
-  none         ``craft finetune --belief none`` (plain PPO, obs and return normalisation)
+  none         ``craft finetune --belief none`` (plain PPO, obs and return normalisation),
+               every environment stepped in one batch (``--step-groups 1``, the default)
+  none-2groups the same, the environments in 2 groups whose steps overlap (``--step-groups 2``)
   craft        ``--belief craft --belief-mode frozen`` (the paper's sizes; the cost of a belief
                does not depend on its weights, so a freshly built one stands in), its step
                cache in bfloat16 (the default)
@@ -35,7 +37,7 @@ import torch
 
 
 def ours(out: Path, belief: str, args, experience: bool = False,
-         kv_dtype: str = "bfloat16") -> float:
+         kv_dtype: str = "bfloat16", step_groups: int = 1) -> float:
     from craft_model import build_belief, save_belief
     from pipelines.finetune import FinetuneConfig, finetune
 
@@ -49,7 +51,7 @@ def ours(out: Path, belief: str, args, experience: bool = False,
         out=out, belief=belief, belief_init=init, belief_mode=mode, benchmark="ML10",
         frames=(args.updates + 1) * steps, num_envs=args.num_envs,
         episodes_per_meta=args.episodes_per_meta, workers=2, experience=experience,
-        belief_kv_dtype=kv_dtype,
+        belief_kv_dtype=kv_dtype, step_groups=step_groups,
         checkpoint_every=args.updates, show_progress=False))
     records = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     timed = records[1:]  # the first update warms up
@@ -143,6 +145,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         rate = {
             "none": ours(Path(tmp) / "none", "none", args),
+            "none-2groups": ours(Path(tmp) / "none-2groups", "none", args, step_groups=2),
             "craft": ours(Path(tmp) / "craft", "craft", args),
             "craft-fp32": ours(Path(tmp) / "craft-fp32", "craft", args, kv_dtype="float32"),
             "none+exp": ours(Path(tmp) / "none-exp", "none", args, experience=True),
@@ -150,10 +153,11 @@ def main() -> None:
     sb3_default, sb3_one = sb3(args, None), sb3(args, 1)
     rate["sb3"] = max(sb3_default, sb3_one)
     for name, value in rate.items():
-        print(f"{name:<10} {value:8,.0f} frames/s")
+        print(f"{name:<14} {value:8,.0f} frames/s")
     print(f"(sb3 with torch's default {torch.get_num_threads()} threads {sb3_default:,.0f}, "
           f"with 1 thread {sb3_one:,.0f} frames/s)")
     print(f"none / sb3      {rate['none'] / rate['sb3']:.2f}  (goal >= 1.2)")
+    print(f"none-2groups / sb3 {rate['none-2groups'] / rate['sb3']:.2f}  (2 overlapping groups)")
     print(f"craft / none    {rate['craft'] / rate['none']:.2f}  (goal >= 0.75)")
     print(f"craft-fp32 / none {rate['craft-fp32'] / rate['none']:.2f}  (the float32 cache)")
     print(f"none+exp / none {rate['none+exp'] / rate['none']:.2f}  (the experience dataset)")
