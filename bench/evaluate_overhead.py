@@ -4,13 +4,14 @@
 
 The plain loop (``env.step`` + the scripted policy with the goal filled in, one environment
 per task, nothing recorded) plays the same episodes as the evaluation: the same tasks,
-variations and reset seeds, split over the same number of processes (2). An episode's cost
-depends on where its reset puts the objects (about 15 % between two seed choices on ML-10),
-so the loop proves it: every episode's return must equal the evaluation's. ``craft evaluate``
+variations and reset seeds, split over the same number of processes (2), and proves it: every
+episode's return must equal the evaluation's. Its processes get the tasks by a static split
+(every other task), as a hand-written loop would; their times are printed. ``craft evaluate``
 adds its meta-episode bookkeeping, worker pipes and per-task statistics; its scripted policies
 play whole meta-episodes in the workers. ``--per-step 1 2`` also times the path a policy takes
 (one round trip per step, in that many overlapping groups), on the same episodes. Neither side
-counts the building of the benchmark object; the plain side's time includes starting its processes.
+counts the building of the benchmark object; the plain side's time includes starting its
+processes.
 Goal (issue 5): evaluation wall time at most 1.3 x plain. The report of the evaluation is kept
 in ``--out`` (the issue's full scripted reference report).
 """
@@ -74,12 +75,15 @@ def parallel_plain_loops(tasks, variations: int, episodes: int, max_steps: int, 
     keyed = list(zip(task_keys(tasks), tasks, strict=True))
     shares = [keyed[i::processes] for i in range(processes)]
     start = time.perf_counter()
-    frames, returns = 0, {}
+    frames, returns, seconds = 0, {}, []
     with ProcessPoolExecutor(processes, mp_context=get_context("spawn")) as pool:
-        for f, _, r in pool.map(plain_loop, shares, *([x] * processes for x in (
+        for f, s, r in pool.map(plain_loop, shares, *([x] * processes for x in (
                 variations, episodes, max_steps, seed))):
             frames += f
             returns.update(r)
+            seconds.append(s)
+    # the static split of tasks leaves one process working alone at the end
+    print("plain processes' stepping times: " + ", ".join(f"{x:.1f} s" for x in seconds))
     return frames, time.perf_counter() - start, returns
 
 

@@ -8,6 +8,8 @@ n_H x 500 steps, 2 environment processes):
   none         ``craft finetune --belief none`` (plain PPO, obs and return normalisation),
                every environment stepped in one batch (``--step-groups 1``, the default)
   none-2groups the same, the environments in 2 groups whose steps overlap (``--step-groups 2``)
+  ray, ray-2groups  (with ``--ray``) ``none`` and ``none-2groups`` with ``--backend ray`` on a
+               local Ray instance: the environment workers are actors, each step a Ray call
   craft        ``--belief craft --belief-mode frozen`` (the paper's sizes; the cost of a belief
                does not depend on its weights, so a freshly built one stands in), its step
                cache in bfloat16 (the default)
@@ -37,7 +39,7 @@ import torch
 
 
 def ours(out: Path, belief: str, args, experience: bool = False,
-         kv_dtype: str = "bfloat16", step_groups: int = 1) -> float:
+         kv_dtype: str = "bfloat16", step_groups: int = 1, backend: str = "local") -> float:
     from craft_model import build_belief, save_belief
     from pipelines.finetune import FinetuneConfig, finetune
 
@@ -51,7 +53,7 @@ def ours(out: Path, belief: str, args, experience: bool = False,
         out=out, belief=belief, belief_init=init, belief_mode=mode, benchmark="ML10",
         frames=(args.updates + 1) * steps, num_envs=args.num_envs,
         episodes_per_meta=args.episodes_per_meta, workers=2, experience=experience,
-        belief_kv_dtype=kv_dtype, step_groups=step_groups,
+        belief_kv_dtype=kv_dtype, step_groups=step_groups, backend=backend,
         checkpoint_every=args.updates, show_progress=False))
     records = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     timed = records[1:]  # the first update warms up
@@ -137,6 +139,7 @@ def main() -> None:
     parser.add_argument("--num-envs", type=int, default=4)
     parser.add_argument("--episodes-per-meta", type=int, default=10)
     parser.add_argument("--updates", type=int, default=2)
+    parser.add_argument("--ray", action="store_true", help="also time the Ray backend")
     args = parser.parse_args()
     frames = args.updates * args.num_envs * args.episodes_per_meta * 500
     print(f"{args.num_envs} envs x {args.episodes_per_meta} episodes x 500 steps, "
@@ -150,6 +153,13 @@ def main() -> None:
             "craft-fp32": ours(Path(tmp) / "craft-fp32", "craft", args, kv_dtype="float32"),
             "none+exp": ours(Path(tmp) / "none-exp", "none", args, experience=True),
         }
+        if args.ray:
+            rate["ray"] = ours(Path(tmp) / "ray", "none", args, backend="ray")
+            rate["ray-2groups"] = ours(Path(tmp) / "ray-2", "none", args, step_groups=2,
+                                       backend="ray")
+            import ray
+
+            ray.shutdown()  # its processes would run beside SB3's timing
     sb3_default, sb3_one = sb3(args, None), sb3(args, 1)
     rate["sb3"] = max(sb3_default, sb3_one)
     for name, value in rate.items():
@@ -161,6 +171,9 @@ def main() -> None:
     print(f"craft / none    {rate['craft'] / rate['none']:.2f}  (goal >= 0.75)")
     print(f"craft-fp32 / none {rate['craft-fp32'] / rate['none']:.2f}  (the float32 cache)")
     print(f"none+exp / none {rate['none+exp'] / rate['none']:.2f}  (the experience dataset)")
+    if args.ray:
+        print(f"ray / none      {rate['ray'] / rate['none']:.2f}  (Ray actors for workers)")
+        print(f"ray-2groups / ray {rate['ray-2groups'] / rate['ray']:.2f}  (overlapping groups)")
 
 
 if __name__ == "__main__":

@@ -403,7 +403,8 @@ def evaluate(
     workers: Annotated[int, typer.Option(help="Environment processes (0: one per core).")] = 0,
     step_groups: Annotated[int, typer.Option(
         help="Groups of environments whose steps overlap, so that the environments and this "
-             "process do not wait for each other (1: all in lockstep).")] = 2,
+             "process do not wait for each other (1: all in lockstep; see docs/scaling.md for "
+             "when 2 pays).")] = 1,
     backend: Annotated[str, typer.Option(
         help="Environment workers: local processes, or ray actors (the learner stays here).")] =
         "local",

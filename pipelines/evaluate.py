@@ -126,7 +126,7 @@ class EvaluateConfig:
     seed: int = 0  # the resets of every meta-episode, the random agent's actions
     num_envs: int = 30  # meta-episodes played at once (more: fewer round trips per frame)
     workers: int = 0  # environment processes; 0: one per core
-    step_groups: int = 2  # groups of environments whose steps overlap (1: lockstep)
+    step_groups: int = 1  # groups of environments whose steps overlap (1: lockstep)
     backend: str = "local"  # environment workers: local processes, or ray actors
     ray_address: str | None = None  # ray: auto, HOST:PORT, or None (a local instance)
     device: str = "auto"
