@@ -40,6 +40,13 @@ def parse_floats(text: str, option: str) -> tuple[float, ...]:
 
 RayAddress = Annotated[str | None, typer.Option(
     help="With --backend ray: auto or HOST:PORT of a cluster (default: a local instance).")]
+# finetune's and evaluate's environment workers
+StepGroups = Annotated[int, typer.Option(
+    help="Groups of environments whose steps overlap, so that the environments and this process "
+         "do not wait for each other (1: all in lockstep; see docs/scaling.md for when 2 "
+         "pays).")]
+EnvBackend = Annotated[str, typer.Option(
+    help="Environment workers: local processes, or ray actors (the learner stays here).")]
 CONFIG_HELP = ("TOML file of these options (its [{0}] table, as in configs/paper_ml10.toml); "
                "flags given override it.")
 
@@ -262,13 +269,8 @@ def finetune(
         10,
     max_steps: Annotated[int, typer.Option(help="H: steps per episode.")] = 500,
     workers: Annotated[int, typer.Option(help="Environment processes (0: one per core).")] = 0,
-    step_groups: Annotated[int, typer.Option(
-        help="Groups of environments whose steps overlap, so that the environments and this "
-             "process do not wait for each other (1: all in lockstep; see docs/scaling.md for "
-             "when 2 pays).")] = 1,
-    backend: Annotated[str, typer.Option(
-        help="Environment workers: local processes, or ray actors (the learner stays here).")] =
-        "local",
+    step_groups: StepGroups = 1,
+    backend: EnvBackend = "local",
     ray_address: RayAddress = None,
     seed: Annotated[int, typer.Option()] = 0,
     device: Annotated[str, typer.Option(help="auto, cpu or cuda[:N].")] = "auto",
@@ -401,13 +403,8 @@ def evaluate(
         None,
     num_envs: Annotated[int, typer.Option(help="Meta-episodes played at once.")] = 30,
     workers: Annotated[int, typer.Option(help="Environment processes (0: one per core).")] = 0,
-    step_groups: Annotated[int, typer.Option(
-        help="Groups of environments whose steps overlap, so that the environments and this "
-             "process do not wait for each other (1: all in lockstep; see docs/scaling.md for "
-             "when 2 pays).")] = 1,
-    backend: Annotated[str, typer.Option(
-        help="Environment workers: local processes, or ray actors (the learner stays here).")] =
-        "local",
+    step_groups: StepGroups = 1,
+    backend: EnvBackend = "local",
     ray_address: RayAddress = None,
     device: Annotated[str, typer.Option(help="auto, cpu or cuda[:N].")] = "auto",
     belief_kv_dtype: Annotated[str, typer.Option(
