@@ -39,18 +39,48 @@ class RotaryEmbedding(nn.Module):
         self.register_buffer("cos", angles.cos().float(), persistent=False)
         self.register_buffer("sin", angles.sin().float(), persistent=False)
 
-    def forward(self, x: Tensor, positions: Tensor) -> Tensor:
-        """x (B, H, T, d); positions long, (1, T) or (B, T)."""
-        cos = self.cos[positions].unsqueeze(1).to(x.dtype)  # (B|1, 1, T, d/2)
-        sin = self.sin[positions].unsqueeze(1).to(x.dtype)
+    def angles(self, positions: Tensor) -> tuple[Tensor, Tensor]:
+        """cos, sin (B|1, 1, T, d/2) at positions, long (1, T) or (B, T)."""
+        return self.cos[positions].unsqueeze(1), self.sin[positions].unsqueeze(1)
+
+    @staticmethod
+    def rotate(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+        """x (B, H, T, d) rotated by the angles of `angles`."""
         x1, x2 = x.chunk(2, dim=-1)
+        cos, sin = cos.to(x.dtype), sin.to(x.dtype)
         return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1)
 
+    def forward(self, x: Tensor, positions: Tensor) -> Tensor:
+        """x (B, H, T, d); positions long, (1, T) or (B, T)."""
+        return self.rotate(x, *self.angles(positions))
 
-def write_slot(cache: Tensor, positions: Tensor, value: Tensor) -> None:
-    """cache (B, H, C, d) <- value (B, H, 1, d) at each row's own slot positions (B, 1)."""
-    rows = torch.arange(cache.shape[0], device=cache.device)
-    cache[rows, :, positions[:, 0]] = value[:, :, 0].to(cache.dtype)
+
+@dataclass
+class StepSlots:
+    """Where one incremental step's token goes in every row's cache and what it may attend
+    to: built once per step (`CraftBelief._slots`) and shared by every layer.
+
+    When all rows are at the same position (a rollout's environments step together), the
+    token is written with a slice and attends without masks; rows at different positions
+    (after a per-row `clear`) are indexed row by row and masked.
+    """
+
+    positions: Tensor  # (B, 1) long: this token's position in each row
+    n_max: int  # the largest position
+    aligned: bool  # every row is at n_max
+    cos: Tensor  # (B|1, 1, 1, d/2): RoPE angles at the token's positions
+    sin: Tensor
+    self_mask: Tensor | None  # (B, 1, 1, n_max + 1): own row's slots 0..position
+    cross_mask: Tensor | None  # (B, 1, 1, n_max): own row's slots < position
+
+    def write(self, cache: Tensor, value: Tensor) -> None:
+        """cache (B, H, C, d) <- value (B, H, 1, d) at each row's position."""
+        value = value[:, :, 0].to(cache.dtype)
+        if self.aligned:
+            cache[:, :, self.n_max] = value
+        else:
+            rows = torch.arange(cache.shape[0], device=cache.device)
+            cache[rows, :, self.positions[:, 0]] = value
 
 
 class RotaryAttention(nn.Module):
@@ -79,6 +109,12 @@ class RotaryAttention(nn.Module):
 
     def v(self, x: Tensor) -> Tensor:
         return self._heads(self.value(x))
+
+    def q_at(self, x: Tensor, slots: StepSlots) -> Tensor:
+        return RotaryEmbedding.rotate(self._heads(self.query(x)), slots.cos, slots.sin)
+
+    def k_at(self, x: Tensor, slots: StepSlots) -> Tensor:
+        return RotaryEmbedding.rotate(self._heads(self.key(x)), slots.cos, slots.sin)
 
     def attend(self, q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None = None,
                is_causal: bool = False) -> Tensor:
@@ -123,17 +159,15 @@ class SelfAttentionBlock(AttentionBlock):
         x = x + a.attend(a.q(h, rope, pos), a.k(h, rope, pos), a.v(h), is_causal=True)
         return x + self.ffn(self.ln_2(x))
 
-    def step(self, x: Tensor, rope: RotaryEmbedding, k_cache: Tensor, v_cache: Tensor,
-             pos: Tensor, n_max: int) -> Tensor:
-        """One token per row, x (B, 1, d) at positions pos (B, 1); caches its key and value."""
+    def step(self, x: Tensor, k_cache: Tensor, v_cache: Tensor, slots: StepSlots) -> Tensor:
+        """One token per row, x (B, 1, d) at `slots`; caches its key and value."""
         h = self.ln_1(x)
         a = self.attn
-        write_slot(k_cache, pos, a.k(h, rope, pos))
-        write_slot(v_cache, pos, a.v(h))
-        slots = torch.arange(n_max + 1, device=x.device)
-        mask = (slots[None] <= pos)[:, None, None]  # (B, 1, 1, L): own row's tokens only
-        q = a.q(h, rope, pos).to(k_cache.dtype)
-        x = x + a.attend(q, k_cache[:, :, :n_max + 1], v_cache[:, :, :n_max + 1], mask=mask)
+        slots.write(k_cache, a.k_at(h, slots))
+        slots.write(v_cache, a.v(h))
+        q = a.q_at(h, slots).to(k_cache.dtype)
+        end = slots.n_max + 1
+        x = x + a.attend(q, k_cache[:, :, :end], v_cache[:, :, :end], mask=slots.self_mask)
         return x + self.ffn(self.ln_2(x))
 
 
@@ -151,28 +185,21 @@ class CrossAttentionBlock(AttentionBlock):
         x = x + a.attend(q, a.k(keys, rope, pos), a.v(values), is_causal=True)
         return x + self.ffn(self.ln_2(x))
 
-    def step(self, x: Tensor, rope: RotaryEmbedding, k_cache: Tensor, v_cache: Tensor,
-             pos: Tensor, n_max: int) -> Tensor:
-        """Query x (B, 1, d) at positions pos (B, 1) over each row's slots < pos."""
-        if n_max == 0:
+    def step(self, x: Tensor, k_cache: Tensor, v_cache: Tensor, slots: StepSlots) -> Tensor:
+        """Query x (B, 1, d) at `slots` over each row's slots before its position."""
+        if slots.n_max == 0:
             return x  # every row is at its context's first token: the caller uses the prior
-        slots = torch.arange(n_max, device=x.device)
-        mask = slots[None] < pos  # (B, L)
-        # rows at position 0 have nothing to attend to; let them see slot 0 to stay finite,
-        # the caller replaces their output by the prior
-        mask[:, 0] |= pos[:, 0] == 0
         a = self.attn
-        q = a.q(self.ln_1(x), rope, pos).to(k_cache.dtype)
-        x = x + a.attend(q, k_cache[:, :, :n_max], v_cache[:, :, :n_max],
-                         mask=mask[:, None, None])
+        q = a.q_at(self.ln_1(x), slots).to(k_cache.dtype)
+        end = slots.n_max
+        x = x + a.attend(q, k_cache[:, :, :end], v_cache[:, :, :end], mask=slots.cross_mask)
         return x + self.ffn(self.ln_2(x))
 
-    def cache_key(self, u_s: Tensor, rope: RotaryEmbedding, k_cache: Tensor,
-                  pos: Tensor) -> None:
-        write_slot(k_cache, pos, self.attn.k(u_s, rope, pos))
+    def cache_key(self, u_s: Tensor, k_cache: Tensor, slots: StepSlots) -> None:
+        slots.write(k_cache, self.attn.k_at(u_s, slots))
 
-    def cache_value(self, u_r: Tensor, v_cache: Tensor, pos: Tensor) -> None:
-        write_slot(v_cache, pos, self.attn.v(u_r))
+    def cache_value(self, u_r: Tensor, v_cache: Tensor, slots: StepSlots) -> None:
+        slots.write(v_cache, self.attn.v(u_r))
 
 
 @dataclass
@@ -261,26 +288,41 @@ class CraftBelief(BeliefModel):
             grown[:, :, :old] = buf
             cache.buffers[name] = grown
 
+    def _slots(self, cache: CraftCache, n_max: int) -> StepSlots:
+        pos = cache.lengths[:, None]  # (B, 1): this token's position in each row's context
+        if bool((cache.lengths == n_max).all()):
+            angle = slice(n_max, n_max + 1)
+            return StepSlots(pos, n_max, True, self.rope.cos[None, None, angle],
+                             self.rope.sin[None, None, angle], None, None)
+        cos, sin = self.rope.angles(pos)
+        slots = torch.arange(n_max + 1, device=pos.device)[None]  # (1, n_max + 1)
+        cross = slots[:, :n_max] < pos  # (B, n_max)
+        # rows at position 0 have nothing to attend to; let them see slot 0 to stay finite,
+        # the caller replaces their output by the prior
+        cross[:, 0] |= pos[:, 0] == 0
+        return StepSlots(pos, n_max, False, cos, sin, (slots <= pos)[:, None, None],
+                         cross[:, None, None])
+
     def _step(self, cache: CraftCache, state: Tensor, reward_token: Tensor,
               prev_action: Tensor | None, n_max: int) -> Tensor:
         self._grow(cache, n_max + 1)
         buf = cache.buffers
-        pos = cache.lengths[:, None]  # (B, 1): this token's position in each row's context
+        slots = self._slots(cache, n_max)
         x = self.drop(self.state_embed(state))[:, None]  # (B, 1, d)
         for i, block in enumerate(self.state_blocks):
-            x = block.step(x, self.rope, buf[f"state{i}.k"], buf[f"state{i}.v"], pos, n_max)
+            x = block.step(x, buf[f"state{i}.k"], buf[f"state{i}.v"], slots)
         u_s = self.ln_state(x)
         # the query s_t meets keys s_0..s_{t-1} and values u^r_0..u^r_{t-1}: h_{t-1}
         h = u_s
         for i, block in enumerate(self.cross_blocks):
-            h = block.step(h, self.rope, buf[f"cross{i}.k"], buf[f"cross{i}.v"], pos, n_max)
+            h = block.step(h, buf[f"cross{i}.k"], buf[f"cross{i}.v"], slots)
         stats = self.head(self.ln_belief(h))[:, 0]  # (B, 2L)
         # only after the query may s_t become a key and rho_t a value (they serve h_t onwards)
         r = self.drop(self.reward_embed(reward_token))[:, None]  # (B, 1, d)
         for i, block in enumerate(self.reward_blocks):
-            r = block.step(r, self.rope, buf[f"reward{i}.k"], buf[f"reward{i}.v"], pos, n_max)
+            r = block.step(r, buf[f"reward{i}.k"], buf[f"reward{i}.v"], slots)
         u_r = self.ln_reward(r)
         for i, block in enumerate(self.cross_blocks):
-            block.cache_key(u_s, self.rope, buf[f"cross{i}.k"], pos)
-            block.cache_value(u_r, buf[f"cross{i}.v"], pos)
+            block.cache_key(u_s, buf[f"cross{i}.k"], slots)
+            block.cache_value(u_r, buf[f"cross{i}.v"], slots)
         return stats
