@@ -18,6 +18,11 @@ n_H x 500 steps, 2 environment processes):
   sb3          stable-baselines3's PPO (the same PPO settings and network, VecNormalize for the
                same normalisation, the same truncation bootstrapping) on an adapter of the same
                MetaVectorEnv; with torch's default threads and with 1 thread, the faster kept
+  env only     the same MetaVectorEnv stepped with fixed random actions and no learner at all:
+               the ceiling of any learner on it, so env-only / sb3 bounds none / sb3
+  belief step  the frozen CRAFT belief stepped alone over one meta-episode of the same shape
+               (``BeliefTracker``, bf16 cache, one thread, no environments): its seconds per
+               vector step b bound craft / none by t / (t + b), t = none's seconds per step
 
 Each system first runs one update that is not timed: it starts the environment processes and
 builds MetaWorld's environments as their tasks are first drawn (a cost that would otherwise fall
@@ -134,6 +139,50 @@ def sb3(args, threads: int | None) -> float:
     return frames / seconds
 
 
+def env_only(args) -> float:
+    """Frames/s of the vector env alone, stepped in lockstep with fixed random actions."""
+    from craft_data.benchmarks import load_benchmark
+    from craft_data.vector_env import MetaVectorEnv
+
+    T = args.episodes_per_meta * 500
+    actions = np.random.default_rng(0).uniform(-1, 1, (T, args.num_envs, 4)).astype(np.float32)
+    with MetaVectorEnv(list(load_benchmark("ML10", "train", 50, 0)), args.num_envs, 2,
+                       args.episodes_per_meta, 500, seed=0) as venv:
+        venv.reset()
+        for t in range(T):  # warm-up meta-episode: builds the tasks' environments
+            venv.step(actions[t])
+        start = time.perf_counter()
+        for _ in range(args.updates):
+            venv.reset()
+            for t in range(T):
+                venv.step(actions[t])
+        seconds = time.perf_counter() - start
+    return args.updates * args.num_envs * T / seconds
+
+
+def belief_step_seconds(args) -> float:
+    """Seconds per vector step of the frozen CRAFT belief alone over one meta-episode of
+    ``num_envs`` rows (states drawn at random: the cost does not depend on the values)."""
+    from craft_model import build_belief
+    from pipelines.finetune import BeliefTracker, torch_threads
+
+    T = args.episodes_per_meta * 500
+    belief = build_belief("craft", state_dim=39, action_dim=4).eval()
+    rng = np.random.default_rng(0)
+    states = torch.from_numpy(rng.normal(size=(T, args.num_envs, 39)).astype(np.float32))
+    rewards = rng.uniform(0, 10, (T, args.num_envs)).astype(np.float32)
+    ends = np.zeros((T, args.num_envs), bool)
+    ends[499::500] = True
+    no_action = torch.zeros(args.num_envs, 4)
+    with torch_threads(1):
+        tracker = BeliefTracker(belief, args.num_envs, torch.device("cpu"), torch.bfloat16)
+        start = time.perf_counter()
+        for t in range(T):
+            tracker.step(states[t])
+            tracker.observe(rewards[t], ends[t], no_action)
+        return (time.perf_counter() - start) / T
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--num-envs", type=int, default=4)
@@ -162,13 +211,21 @@ def main() -> None:
             ray.shutdown()  # its processes would run beside SB3's timing
     sb3_default, sb3_one = sb3(args, None), sb3(args, 1)
     rate["sb3"] = max(sb3_default, sb3_one)
+    rate["env only"] = env_only(args)
+    b = belief_step_seconds(args)
     for name, value in rate.items():
         print(f"{name:<14} {value:8,.0f} frames/s")
     print(f"(sb3 with torch's default {torch.get_num_threads()} threads {sb3_default:,.0f}, "
           f"with 1 thread {sb3_one:,.0f} frames/s)")
+    t_none = args.num_envs / rate["none"]
+    print(f"belief step alone {b * 1e3:.2f} ms per vector step; none {t_none * 1e3:.2f} ms")
     print(f"none / sb3      {rate['none'] / rate['sb3']:.2f}  (goal >= 1.2)")
+    print(f"env only / sb3  {rate['env only'] / rate['sb3']:.2f}  (no learner on this env "
+          "can exceed this / sb3)")
     print(f"none-2groups / sb3 {rate['none-2groups'] / rate['sb3']:.2f}  (2 overlapping groups)")
     print(f"craft / none    {rate['craft'] / rate['none']:.2f}  (goal >= 0.75)")
+    print(f"t / (t + b)     {t_none / (t_none + b):.2f}  (craft / none if the belief step "
+          "cost in the rollout what it costs alone)")
     print(f"craft-fp32 / none {rate['craft-fp32'] / rate['none']:.2f}  (the float32 cache)")
     print(f"none+exp / none {rate['none+exp'] / rate['none']:.2f}  (the experience dataset)")
     if args.ray:

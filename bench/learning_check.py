@@ -1,6 +1,7 @@
 """Does a pretrained, frozen CRAFT belief help PPO where only the reward reveals the task?
 
     python bench/learning_check.py --out runs/learning-check [--frames 500000] [--seed 0]
+        [--ppo-seeds 0 1]
 
 ML1 ``reach-v3``: MetaWorld's ML benchmarks hide the goal (it is zeroed in the observation),
 so a policy can find it only through the rewards. The script
@@ -9,9 +10,11 @@ so a policy can find it only through the rewards. The script
    ``--max-steps``; action noise 0, 0.5, 1, 2, cycled) and uniform-random ones,
 2. pretrains ``craft`` on both (``craft pretrain``),
 3. runs ``craft finetune`` twice at once, same frames, seeds and environments:
-   ``--belief none`` and ``--belief craft --belief-mode frozen``,
-4. prints both learning curves and their end points (the mean of the last ``--tail`` updates):
-   return, success, final-episode return and R_f - mean R.
+   ``--belief none`` and ``--belief craft --belief-mode frozen``, for each of ``--ppo-seeds``
+   (the data and the pretrained belief are those of ``--seed``; new PPO seeds reuse them),
+4. prints both learning curves (means over the PPO seeds) and their end points (the mean of the
+   last ``--tail`` updates), per seed and averaged: return, success, final-episode return and
+   R_f - mean R.
 
 Each step is skipped when its output already exists, so the script resumes. Goal (issue 4):
 ``craft`` ends with a higher return and success than ``none``, and its final-episode return is
@@ -74,7 +77,9 @@ def main() -> None:
     parser.add_argument("--episodes-per-meta", type=int, default=3)
     parser.add_argument("--max-steps", type=int, default=200)
     parser.add_argument("--pretrain-steps", type=int, default=800)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="of the data and the pretraining")
+    parser.add_argument("--ppo-seeds", type=int, nargs="+", default=[0],
+                        help="seeds of the PPO runs, two at a time (none and craft)")
     parser.add_argument("--tail", type=int, default=10, help="updates averaged at the end")
     args = parser.parse_args()
     out = args.out.resolve()
@@ -100,38 +105,49 @@ def main() -> None:
                    100, "--seed", args.seed, "--quiet", *resume, log=log))
     prepared = time.perf_counter() - start
 
-    common = ["--benchmark", "reach-v3", "--frames", args.frames, "--num-envs", args.num_envs,
-              *shape, "--workers", 1, "--seed", args.seed, "--checkpoint-every", 10,
-              "--no-experience", "--quiet"]
-    runs = {"none": (out / "ppo-none", ["--belief", "none"]),
-            "craft": (out / "ppo-craft", ["--belief", "craft", "--belief-init", pretrained,
-                                          "--belief-mode", "frozen"])}
-    procs = []
-    for run, flags in runs.values():
-        done = (run / "metrics.jsonl").exists() and end_points(run, 1)["frames"] >= (
-            args.frames // (args.num_envs * args.episodes_per_meta * args.max_steps)
-            * args.num_envs * args.episodes_per_meta * args.max_steps)
-        if not done:
-            resume = ["--resume"] if (run / "checkpoints" / "last").exists() else []
-            procs.append(craft("finetune", "--out", run, *flags, *common, *resume, log=log))
-    wait(*procs)
+    frames_per_update = args.num_envs * args.episodes_per_meta * args.max_steps
+    flags = {"none": ["--belief", "none"],
+             "craft": ["--belief", "craft", "--belief-init", pretrained,
+                       "--belief-mode", "frozen"]}
+    runs = {(name, seed): out / f"ppo-{name}-seed{seed}"
+            for seed in args.ppo_seeds for name in flags}
+    for seed in args.ppo_seeds:  # both systems of a seed at once, one core each
+        procs = []
+        for name in flags:
+            run = runs[name, seed]
+            done = (run / "metrics.jsonl").exists() and end_points(run, 1)["frames"] >= (
+                args.frames // frames_per_update * frames_per_update)
+            if not done:
+                resume = ["--resume"] if (run / "checkpoints" / "last").exists() else []
+                procs.append(craft(
+                    "finetune", "--out", run, *flags[name], "--benchmark", "reach-v3",
+                    "--frames", args.frames, "--num-envs", args.num_envs, *shape,
+                    "--workers", 1, "--seed", seed, "--checkpoint-every", 10,
+                    "--no-experience", "--quiet", *resume, log=log))
+        wait(*procs)
     print(f"reach-v3 (goal hidden), {args.num_envs} envs x {args.episodes_per_meta} episodes x "
-          f"{args.max_steps} steps per meta-episode, seed {args.seed}; data and pretraining "
+          f"{args.max_steps} steps per meta-episode; data and pretraining seed {args.seed}, "
+          f"PPO seeds {' '.join(map(str, args.ppo_seeds))}; data and pretraining "
           f"{prepared:.0f} s, whole script {time.perf_counter() - start:.0f} s")
-    print("\nlearning curves (frames: mean return / success over each stretch)")
-    curves = {name: curve(run, 10) for name, (run, _) in runs.items()}
+    print("\nlearning curves (frames: mean return / success over each stretch, mean over seeds)")
+    curves = {name: np.mean([curve(runs[name, s], 10) for s in args.ppo_seeds], axis=0)
+              for name in flags}
     for (f, r0, s0), (_, r1, s1) in zip(curves["none"], curves["craft"], strict=True):
-        print(f"  {f:>9,}  none {r0:8.1f} / {s0:.3f}   craft {r1:8.1f} / {s1:.3f}")
+        print(f"  {f:>9,.0f}  none {r0:8.1f} / {s0:.3f}   craft {r1:8.1f} / {s1:.3f}")
     print(f"\nend points (mean of the last {args.tail} updates)")
-    results = {name: end_points(run, args.tail) for name, (run, _) in runs.items()}
+    results = {f"{name}-seed{seed}": end_points(run, args.tail)
+               for (name, seed), run in runs.items()}
+    for name in flags:
+        seeds = [results[f"{name}-seed{s}"] for s in args.ppo_seeds]
+        results[name] = {k: float(np.mean([e[k] for e in seeds])) for k in seeds[0]}
     for name, e in results.items():
-        print(f"  {name:<6} frames {e['frames']:,}  return {e['return']:.1f}  success "
+        print(f"  {name:<12} frames {e['frames']:,.0f}  return {e['return']:.1f}  success "
               f"{e['success']:.3f}  final return {e['final_return']:.1f}  R_f - mean R "
               f"{e['final_minus_mean_return']:+.1f}  final success {e['final_success']:.3f}  "
               f"({e['wall_s']:.0f} s of updates)")
     c, n = results["craft"], results["none"]
-    print(f"\ncraft return > none: {c['return'] > n['return']}; success > none: "
-          f"{c['success'] > n['success']}; craft R_f > mean R: "
+    print(f"\nmeans over seeds: craft return > none: {c['return'] > n['return']}; success > "
+          f"none: {c['success'] > n['success']}; craft R_f > mean R: "
           f"{c['final_return'] > c['return']}")
     (out / "result.json").write_text(json.dumps(results, indent=2) + "\n")
 

@@ -106,21 +106,81 @@ class ActorCritic(nn.Module):
         s, b = self._inputs(state, belief)
         return self.critic(s, b).squeeze(-1)
 
-    @torch.no_grad()
-    def act(self, state: Tensor, belief: Tensor | None, deterministic: bool = False
-            ) -> tuple[Tensor, Tensor, Tensor]:
-        """(action, log-prob, value); the env clips the action to its bounds. Called once per
-        rollout step: the inputs are normalised once and the Gaussian written out, without
-        ``torch.distributions``' argument checks (half the cost at a rollout's batch sizes)."""
-        s, b = self._inputs(state, belief)
-        mean = self.actor(s, b)
-        std = self.log_std.exp()
-        action = mean if deterministic else mean + std * torch.randn_like(mean)
-        logprob = (-0.5 * ((action - mean) / std).pow(2) - self.log_std - _LOG_SQRT_2PI).sum(-1)
-        return action, logprob, self.critic(s, b).squeeze(-1)
+    def rollout_policy(self) -> RolloutPolicy:
+        """What acts in a rollout: this agent as it is now, for the steps until its next
+        update (see :class:`RolloutPolicy`)."""
+        return RolloutPolicy(self)
 
     def evaluate(self, state: Tensor, belief: Tensor | None, action: Tensor
                  ) -> tuple[Tensor, Tensor, Tensor]:
         """(log-prob, entropy, value) of stored actions, with gradients."""
         dist = self.distribution(state, belief)
         return dist.log_prob(action).sum(-1), dist.entropy().sum(-1), self.value(state, belief)
+
+
+class RolloutPolicy:
+    """``ActorCritic``'s actor and critic as they are at its creation, for acting: (action,
+    log-prob, value) in one pass, the two networks side by side.
+
+    A rollout calls the agent once per step for a handful of environments, where the cost is
+    the number of kernels, not their size. Here the state is normalised once, the actor's and
+    the critic's layers of each depth are one block-diagonal matrix (one matmul and one tanh
+    for both), and the Gaussian is written out without ``torch.distributions``' checks. The
+    numbers are the agent's (up to float summation order). It copies the weights and the
+    normaliser's statistics: make a new one after each update.
+
+        policy = agent.rollout_policy()               # at the start of a rollout
+        action, logprob, value = policy.act(state, belief)
+    """
+
+    def __init__(self, agent: ActorCritic) -> None:
+        self.config = agent.config
+        norm = agent.state_norm
+        with torch.no_grad():
+            self.state_mean = norm.mean.float()
+            self.state_std = torch.sqrt(norm.var.float() + norm.eps)
+            self.clip = norm.clip
+            first, hidden = zip(*(self._layers(t) for t in (agent.actor, agent.critic)),
+                                strict=True)
+            # depth 0: both trunks' embeddings read the same input [state, belief]
+            self.weights = [torch.cat([w for w, _ in first])]
+            self.biases = [torch.cat([b for _, b in first])]
+            for pair in zip(*hidden, strict=True):  # deeper: block-diagonal actor | critic
+                self.weights.append(torch.block_diag(*(w for w, _ in pair)))
+                self.biases.append(torch.cat([b for _, b in pair]))
+            self.log_std = agent.log_std.detach().clone()
+            self.std = self.log_std.exp()
+
+    def _layers(self, trunk: _Trunk) -> tuple[tuple[Tensor, Tensor], list[tuple[Tensor, Tensor]]]:
+        """The trunk's embedding as one (weight, bias) over [state, belief], then its layers."""
+        embeds = [trunk.state_embed[0]]
+        if trunk.belief_embed is not None:
+            embeds.append(trunk.belief_embed[0])
+        weight = torch.block_diag(*(m.weight for m in embeds))
+        bias = torch.cat([m.bias for m in embeds])
+        layers = [(m.weight.detach(), m.bias.detach()) for m in trunk.net
+                  if isinstance(m, nn.Linear)]
+        return (weight, bias), layers
+
+    @torch.no_grad()
+    def act(self, state: Tensor, belief: Tensor | None, deterministic: bool = False
+            ) -> tuple[Tensor, Tensor, Tensor]:
+        """(action, log-prob, value) at raw states (B, S) and beliefs (B, 2L) or None; the
+        env clips the action to its bounds."""
+        if (belief is None) != (self.config.belief_dim == 0):
+            raise ValueError("this policy was built "
+                             + ("without" if self.config.belief_dim == 0 else "with")
+                             + " a belief input")
+        h = ((state - self.state_mean) / self.state_std).clamp(-self.clip, self.clip)
+        if belief is not None:
+            h = torch.cat([h, belief], dim=-1)
+        last = len(self.weights) - 1
+        for i, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):
+            h = torch.nn.functional.linear(h, weight, bias)
+            if i < last:
+                h = torch.tanh(h)
+        mean, value = h[:, :self.config.action_dim], h[:, self.config.action_dim]
+        action = mean if deterministic else mean + self.std * torch.randn_like(mean)
+        logprob = (-0.5 * ((action - mean) / self.std).pow(2) - self.log_std
+                   - _LOG_SQRT_2PI).sum(-1)
+        return action, logprob, value

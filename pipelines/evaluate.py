@@ -307,6 +307,7 @@ class PolicyActor:
         if self.belief is not None:  # a new context per meta-episode
             self.tracker = BeliefTracker(self.belief, len(seeds), self.device, self.kv_dtype)
         self.executed = torch.zeros(len(seeds), ACTION_DIM, device=self.device)
+        self.policy = self.agent.rollout_policy()  # the agent as it is now
 
     def act(self, states: np.ndarray, goals: np.ndarray | None, tasks: list[str]
             ) -> np.ndarray:
@@ -315,7 +316,7 @@ class PolicyActor:
         if self.belief is not None:
             b = self.tracker.step(s)
             self.last_belief = b.cpu().numpy()
-        action, _, _ = self.agent.act(s, b, deterministic=True)
+        action, _, _ = self.policy.act(s, b, deterministic=True)
         self.executed = action.clamp(-1.0, 1.0)  # what the environment executes
         return self.executed.cpu().numpy()
 

@@ -327,6 +327,7 @@ def run_meta_episode(venv: MetaVectorEnv, agent: ActorCritic, belief: BeliefMode
         beliefs = np.empty((T, N, 2 * belief.config.latent_dim), np.float32)
         trackers = [BeliefTracker(belief, len(envs), device, kv_dtype) for envs in groups]
     executed: list[torch.Tensor | None] = [None] * len(groups)
+    policy = agent.rollout_policy()  # the agent as it is until the update after this rollout
 
     def act(g: int, t: int, group_obs: np.ndarray) -> np.ndarray:
         envs = groups[g]
@@ -335,7 +336,7 @@ def run_meta_episode(venv: MetaVectorEnv, agent: ActorCritic, belief: BeliefMode
         if trackers:
             b = trackers[g].step(s)
             beliefs[t, envs] = b.cpu().numpy()
-        action, logprob, value = agent.act(s, b, deterministic=deterministic)
+        action, logprob, value = policy.act(s, b, deterministic=deterministic)
         action_np = action.cpu().numpy()
         states[t, envs], goals[t, envs], actions[t, envs] = group_obs, venv.goals[envs], action_np
         logprobs[t, envs], values[t, envs] = logprob.cpu().numpy(), value.cpu().numpy()

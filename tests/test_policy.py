@@ -25,27 +25,56 @@ def test_running_norm_matches_the_batch_statistics():
 def test_actor_critic_shapes_and_log_probs():
     policy = ActorCritic(PolicyConfig(state_dim=39, action_dim=4, belief_dim=5))
     state, belief = torch.randn(7, 39), torch.randn(7, 10)
-    action, logp, value = policy.act(state, belief)
+    action, logp, value = policy.rollout_policy().act(state, belief)
     assert action.shape == (7, 4) and logp.shape == (7,) and value.shape == (7,)
     new_logp, entropy, new_value = policy.evaluate(state, belief, action)
-    assert torch.allclose(new_logp, logp) and torch.allclose(new_value, value)
+    torch.testing.assert_close(new_logp, logp)
+    torch.testing.assert_close(new_value, value)
     assert entropy.shape == (7,)
     with pytest.raises(ValueError, match="with a belief input"):
-        policy.act(state, None)
+        policy.rollout_policy().act(state, None)
     plain = ActorCritic(PolicyConfig(state_dim=39, action_dim=4))
-    assert plain.act(state, None)[0].shape == (7, 4)
+    assert plain.rollout_policy().act(state, None)[0].shape == (7, 4)
+
+
+@pytest.mark.parametrize("belief_dim", [0, 5])
+def test_rollout_policy_gives_the_agents_numbers(belief_dim):
+    """The fused pass (actor and critic side by side) equals the two networks, normalised
+    states included, and it is a snapshot: a later update does not reach it."""
+    torch.manual_seed(0)
+    agent = ActorCritic(PolicyConfig(state_dim=39, action_dim=4, belief_dim=belief_dim,
+                                     hidden_layers=(32, 16)))
+    agent.state_norm.update(torch.randn(500, 39) * 3 + 1)
+    with torch.no_grad():  # non-trivial output layers (they start near zero)
+        for p in agent.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    state = torch.randn(6, 39) * 3
+    belief = torch.randn(6, 2 * belief_dim) if belief_dim else None
+    policy = agent.rollout_policy()
+    mean, _, value = policy.act(state, belief, deterministic=True)
+    dist = agent.distribution(state, belief)
+    torch.testing.assert_close(mean, dist.mean.detach(), atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(value, agent.value(state, belief).detach(), atol=1e-6,
+                               rtol=1e-5)
+    action, logp, _ = policy.act(state, belief)
+    torch.testing.assert_close(logp, dist.log_prob(action).sum(-1).detach(), atol=1e-5,
+                               rtol=1e-5)
+    with torch.no_grad():
+        agent.critic.net[-1].bias.add_(1.0)
+    torch.testing.assert_close(policy.act(state, belief)[2], value)  # the snapshot
+    torch.testing.assert_close(agent.rollout_policy().act(state, belief)[2], value + 1.0)
 
 
 def test_sampled_actions_follow_the_policy_gaussian():
     torch.manual_seed(0)
     policy = ActorCritic(PolicyConfig(state_dim=39, action_dim=4, init_log_std=-0.5))
     state = torch.randn(1, 39).expand(20_000, 39)
-    action, logp, _ = policy.act(state, None)
+    action, logp, _ = policy.rollout_policy().act(state, None)
     dist = policy.distribution(state[:1], None)
     torch.testing.assert_close(action.mean(0), dist.mean[0], atol=0.02, rtol=0)
     torch.testing.assert_close(action.std(0), dist.stddev[0], atol=0.01, rtol=0)
     torch.testing.assert_close(logp, dist.log_prob(action).sum(-1), atol=1e-5, rtol=1e-5)
-    mean_action = policy.act(state[:3], None, deterministic=True)[0]
+    mean_action = policy.rollout_policy().act(state[:3], None, deterministic=True)[0]
     torch.testing.assert_close(mean_action, dist.mean.detach().expand(3, 4))
 
 
