@@ -196,9 +196,10 @@ class BeliefModel(nn.Module):
         raise NotImplementedError
 
     def _step(self, cache: BeliefCache, state: Tensor, reward_token: Tensor,
-              prev_action: Tensor | None, n_max: int) -> Tensor:
-        """One token per row at position cache.lengths (n_max = its maximum). Returns (B, 2L);
-        rows at position 0 are replaced by the prior afterwards. Does not advance lengths."""
+              prev_action: Tensor | None, n_max: int, aligned: bool) -> Tensor:
+        """One token per row at position cache.lengths (n_max = its maximum; aligned: every
+        row is at n_max). Returns (B, 2L); rows at position 0 are replaced by the prior
+        afterwards. Does not advance lengths."""
         raise NotImplementedError
 
     def _clear_rows(self, cache: BeliefCache, mask: Tensor) -> None:
@@ -303,7 +304,8 @@ class BeliefModel(nn.Module):
         for name, t in (("arrival_reward", arrival_reward), ("reset", reset)):
             if tuple(t.shape) != (B,):
                 raise ValueError(f"{name} must be (B,) = ({B},), got {tuple(t.shape)}")
-        n_max = int(cache.lengths.max())  # one host sync per step, shared by all layers
+        # one host sync per step, shared by all layers
+        n_min, n_max = torch.stack(torch.aminmax(cache.lengths)).tolist()
         self._check_context_len(n_max + 1)
         dtype = self.state_mean.dtype
         first = cache.lengths == 0  # (B,)
@@ -314,7 +316,7 @@ class BeliefModel(nn.Module):
         if self.uses_actions:
             prev_action = self._check_actions(action, (B,)).masked_fill(first[:, None], 0.0)
         stats = self._step(cache, self._norm_states(state.to(dtype)), reward_token, prev_action,
-                           n_max)
+                           n_max, n_min == n_max)
         stats = stats.masked_fill(first[:, None], 0.0)  # prior: mu 0, log-variance 0
         cache.lengths += 1
         mu, logvar = stats.chunk(2, dim=-1)

@@ -288,9 +288,9 @@ class CraftBelief(BeliefModel):
             grown[:, :, :old] = buf
             cache.buffers[name] = grown
 
-    def _slots(self, cache: CraftCache, n_max: int) -> StepSlots:
+    def _slots(self, cache: CraftCache, n_max: int, aligned: bool) -> StepSlots:
         pos = cache.lengths[:, None]  # (B, 1): this token's position in each row's context
-        if bool((cache.lengths == n_max).all()):
+        if aligned:
             angle = slice(n_max, n_max + 1)
             return StepSlots(pos, n_max, True, self.rope.cos[None, None, angle],
                              self.rope.sin[None, None, angle], None, None)
@@ -304,10 +304,10 @@ class CraftBelief(BeliefModel):
                          cross[:, None, None])
 
     def _step(self, cache: CraftCache, state: Tensor, reward_token: Tensor,
-              prev_action: Tensor | None, n_max: int) -> Tensor:
+              prev_action: Tensor | None, n_max: int, aligned: bool) -> Tensor:
         self._grow(cache, n_max + 1)
         buf = cache.buffers
-        slots = self._slots(cache, n_max)
+        slots = self._slots(cache, n_max, aligned)
         x = self.drop(self.state_embed(state))[:, None]  # (B, 1, d)
         for i, block in enumerate(self.state_blocks):
             x = block.step(x, buf[f"state{i}.k"], buf[f"state{i}.v"], slots)

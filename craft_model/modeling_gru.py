@@ -79,7 +79,7 @@ class GRUBelief(BeliefModel):
         )
 
     def _step(self, cache: GRUCache, state: Tensor, reward_token: Tensor,
-              prev_action: Tensor | None, n_max: int) -> Tensor:
+              prev_action: Tensor | None, n_max: int, aligned: bool) -> Tensor:
         x = self.drop(self._embed(state, cache.last_reward_token, prev_action))[:, None]
         out, cache.hidden = self.gru(x, cache.hidden)  # (B, 1, H)
         cache.last_reward_token = reward_token.to(cache.last_reward_token.dtype)
