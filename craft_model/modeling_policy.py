@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from craft_model.configuration_policy import PolicyConfig
@@ -44,6 +45,12 @@ class RunningNorm(nn.Module):
 
 
 _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
+
+
+def _check_belief_input(config: PolicyConfig, belief: Tensor | None) -> None:
+    if (belief is None) != (config.belief_dim == 0):
+        raise ValueError("this policy was built "
+                         + ("without" if config.belief_dim == 0 else "with") + " a belief input")
 
 
 def _layer(i: int, o: int, gain: float = math.sqrt(2)) -> nn.Linear:
@@ -91,10 +98,7 @@ class ActorCritic(nn.Module):
         self.log_std = nn.Parameter(torch.full((config.action_dim,), config.init_log_std))
 
     def _inputs(self, state: Tensor, belief: Tensor | None) -> tuple[Tensor, Tensor | None]:
-        if (belief is None) != (self.config.belief_dim == 0):
-            raise ValueError("this policy was built "
-                             + ("without" if self.config.belief_dim == 0 else "with")
-                             + " a belief input")
+        _check_belief_input(self.config, belief)
         return self.state_norm(state), None if belief is None else belief.detach()
 
     def distribution(self, state: Tensor, belief: Tensor | None
@@ -167,16 +171,13 @@ class RolloutPolicy:
             ) -> tuple[Tensor, Tensor, Tensor]:
         """(action, log-prob, value) at raw states (B, S) and beliefs (B, 2L) or None; the
         env clips the action to its bounds."""
-        if (belief is None) != (self.config.belief_dim == 0):
-            raise ValueError("this policy was built "
-                             + ("without" if self.config.belief_dim == 0 else "with")
-                             + " a belief input")
+        _check_belief_input(self.config, belief)
         h = ((state - self.state_mean) / self.state_std).clamp(-self.clip, self.clip)
         if belief is not None:
             h = torch.cat([h, belief], dim=-1)
         last = len(self.weights) - 1
         for i, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = torch.nn.functional.linear(h, weight, bias)
+            h = F.linear(h, weight, bias)
             if i < last:
                 h = torch.tanh(h)
         mean, value = h[:, :self.config.action_dim], h[:, self.config.action_dim]
