@@ -1,22 +1,40 @@
 """``craft probe``: what a belief model's latent holds about the task, along each context.
 
 At each probe position p (output p of a context: the belief for acting at s_p, which has seen
-p arrival rewards, see ``craft_model.modeling_belief``) and over the contexts longer than p:
+s_0..s_p and the arrival rewards of s_0..s_{p-1}, see ``docs/alignment.md``) and over the
+contexts longer than p:
 
 - ``accuracy``: a multinomial logistic regression (small L2) from the latent mean mu_p to the
   task name;
-- ``goal_r2``: a ridge regression from mu_p to the hidden goal ``observation.goal`` (states do
-  not show it, so the belief must infer it from rewards); R^2 = 1 - SSE / SST per goal
-  coordinate, averaged over the coordinates that vary (a constant coordinate, SST 0, is left
-  out rather than giving NaN; None if none varies);
+- ``goal_r2``: a ridge regression from mu_p to the hidden goal ``observation.goal``; R^2 = 1 -
+  SSE / SST per goal coordinate, averaged over the coordinates that vary (a constant
+  coordinate, SST 0, is left out rather than giving NaN; None if none varies);
+- ``goal_r2_state``: the same ridge probe from the state s_p alone, and ``goal_r2_joint`` from
+  s_p and mu_p together; ``goal_gain`` = joint - state is what the belief knows of the goal
+  that the state does not show. Scripted trajectories go straight to their goal, so a state in
+  mid-episode often shows it; at the first frame of a later episode (p = H, the initial state
+  again) it shows nothing, and whatever the joint probe finds came through the belief;
 - ``accuracy_mean``, ``goal_r2_mean``: the same probes on the running mean of mu_1..mu_p (output
-  0 is the prior N(0, I), the same for every context, so it is left out of the mean);
+  0 is the prior N(0, I), the same for every context, so it is left out of the mean), and
+  ``goal_r2_state_mean``, ``goal_r2_joint_mean``, ``goal_gain_mean``: the state side of those
+  is [s_p, mean of s_0..s_p], the states' history as the running latent sees it;
 - ``reward_r2``: R^2 of the model's own reward decoder at output p, fed the latent mean (not a
   sample, so the score is deterministic) and decoding transition p-1 -> p, i.e. r_p =
   ``next_rewards[p-1]``, as the ELBO does. R^2 is invariant to the affine reward normalisation,
   so it is the same on the raw and the normalised scale. Contexts whose frame p-1 ends an
   episode have no transition there and are left out. No fitting is involved: the decoder was
-  trained, maybe on these very contexts.
+  trained, maybe on these very contexts;
+- ``reward_r2_copy``: R^2 of predicting that same target by the last reward the belief has
+  seen (the newest arrival reward before s_p that is not a reset), no fit, over the contexts
+  that have both. Rewards are smooth, so this copy is a strong predictor: ``reward_r2`` is
+  evidence of task inference only where it beats it;
+- ``active_dims``: the latent dimensions whose KL(N(mu_p, std_p) || N(0, 1)), averaged over
+  the probed contexts, exceeds 0.05 nats: the dimensions that carry anything.
+
+``per_task`` repeats every figure but accuracy task by task (task -> figure -> position), each
+probe fitted on that task's contexts only: a task whose goal sits at a fixed offset from its
+initial object position (door, drawer, lever, window) tells nothing about reward-based
+inference, and pooled figures would hide it.
 
 Probes are cross-validated over folds of whole task variations (``context_groups``): every
 context is scored by the probe fitted on the folds that do not hold its variation, features are
@@ -26,7 +44,7 @@ their size; for R^2 pooling matters, since a fold of one variation has a constan
 Folds are dealt task by task, so a task with at least ``folds`` variations is never held out as
 a whole. ``chance`` is the majority-task rate over the probed contexts (1 / number of tasks when
 they are balanced): what predicting the most frequent task scores. A dataset without
-``observation.goal`` gives ``goal_r2`` and ``goal_r2_mean`` None.
+``observation.goal`` gives every goal figure None.
 """
 
 from __future__ import annotations
@@ -47,18 +65,28 @@ DEFAULT_POSITIONS = (1, 10, 100, 500, 1000)
 DEFAULT_FOLDS = 5
 L2 = 1e-3  # per-sample weight penalty of both probes (features are standardised)
 BATCH_FRAMES = 8_192  # frames per inference batch: bounds memory whatever the context length
-METRICS = ("accuracy", "accuracy_mean", "goal_r2", "goal_r2_mean", "reward_r2")
+ACTIVE_KL = 0.05  # nats: a latent dimension with less mean KL to N(0, 1) carries nothing
+GOAL_METRICS = ("goal_r2", "goal_r2_state", "goal_r2_joint", "goal_gain",
+                "goal_r2_mean", "goal_r2_state_mean", "goal_r2_joint_mean", "goal_gain_mean")
+REWARD_METRICS = ("reward_r2", "reward_r2_copy")
+METRICS = ("accuracy", "accuracy_mean", *GOAL_METRICS, *REWARD_METRICS, "active_dims")
+TASK_METRICS = tuple(m for m in METRICS if not m.startswith("accuracy"))
 
 
 @dataclass
 class Readout:
-    """What the belief gives at the probe positions, per context: (C, P, ...), NaN where the
-    context is not longer than the position (or, for rewards, has no transition there)."""
+    """What the belief (and the data) give at the probe positions, per context: (C, P, ...),
+    NaN where the context is not longer than the position (or, for rewards, has no transition
+    there, or no reward seen yet for the copy)."""
 
     mu: np.ndarray  # (C, P, L) latent mean at output p
     running: np.ndarray  # (C, P, L) mean of mu_1..mu_p
+    kl: np.ndarray  # (C, P, L) KL(N(mu_p, std_p) || N(0, 1)) per latent dimension
+    state: np.ndarray  # (C, P, S) s_p, raw
+    state_running: np.ndarray  # (C, P, S) mean of s_0..s_p, raw
     reward_pred: np.ndarray  # (C, P) decoded r_p, normalised
     reward_target: np.ndarray  # (C, P) r_p, normalised
+    reward_copy: np.ndarray  # (C, P) the last arrival reward output p has seen, normalised
 
 
 # ------------------------------------------------------------------ reading beliefs
@@ -98,16 +126,35 @@ def _read_batch(belief: BeliefModel, data: ContextData, contexts: np.ndarray,
     actions = None
     if belief.uses_actions:
         actions = tensor(data.actions[index]).to(dtype)
-    mu, _ = belief.infer(states, arrival_rewards(next_rewards, resets), resets, actions)
+    mu, std = belief.infer(states, arrival_rewards(next_rewards, resets), resets, actions)
 
     # positions this batch's padding reaches are clamped here and masked as NaN by the caller
     p = torch.as_tensor(np.minimum(positions, T - 1), device=device)  # (P,)
     running = mu[:, 1:].cumsum(1)[:, p - 1] / p[None, :, None].to(dtype)
+    mu_p, std_p = mu[:, p], std[:, p]  # (B, P, L)
+    kl = 0.5 * (mu_p.pow(2) + std_p.pow(2) - 1.0) - std_p.clamp(min=MIN_STD).log()
     s = belief._norm_states(states)  # the decoders read normalised states, as in the ELBO
     action_prev = None if actions is None else actions[:, p - 1]
-    pred = belief.reward_decoder(mu[:, p], s[:, p - 1], s[:, p], action_prev)  # (B, P)
+    pred = belief.reward_decoder(mu_p, s[:, p - 1], s[:, p], action_prev)  # (B, P)
     target = belief._norm_rewards(next_rewards[:, p - 1])
-    return {"mu": mu[:, p], "running": running, "reward_pred": pred, "reward_target": target}
+    return {"mu": mu_p, "running": running, "kl": kl, "reward_pred": pred,
+            "reward_target": target}
+
+
+def _last_seen_reward(data: ContextData, frames: np.ndarray) -> np.ndarray:
+    """The newest arrival reward before each frame's state, within its context (NaN if none).
+
+    Output p (frame f = start + p) has seen the arrival rewards of frames start..f-1; a reset's
+    is 0 by construction, not a reward, so the copy takes the newest non-reset one.
+    """
+    n = len(data.states)
+    has_arrival = ~data.resets.copy()
+    has_arrival[data.context_starts] = False  # a context's first frame starts an episode
+    arrival = np.r_[np.nan, data.next_rewards[:-1]].astype(np.float64)  # rho_f = r of f-1
+    source = np.where(has_arrival, np.arange(n), -1)
+    newest = np.maximum.accumulate(source)  # (N,) newest frame <= f with an arrival reward
+    before = np.where(frames > 0, newest[np.maximum(frames - 1, 0)], -1)
+    return np.where(before >= 0, arrival[np.maximum(before, 0)], np.nan), before
 
 
 def read_beliefs(belief: BeliefModel, data: ContextData, positions: Sequence[int],
@@ -121,6 +168,7 @@ def read_beliefs(belief: BeliefModel, data: ContextData, positions: Sequence[int
     C, P, L = data.num_contexts, len(positions), belief.config.latent_dim
     lengths = np.minimum(data.context_lengths, positions.max() + 1)
     out = {"mu": np.full((C, P, L), np.nan), "running": np.full((C, P, L), np.nan),
+           "kl": np.full((C, P, L), np.nan),
            "reward_pred": np.full((C, P), np.nan), "reward_target": np.full((C, P), np.nan)}
     readable = np.flatnonzero(lengths > positions.min())  # shorter ones have no probe position
     was_training = belief.training
@@ -135,12 +183,25 @@ def read_beliefs(belief: BeliefModel, data: ContextData, positions: Sequence[int
         belief.train(was_training)
 
     present = positions[None, :] < data.context_lengths[:, None]  # (C, P)
-    frame_before = np.minimum(data.context_starts[:, None] + positions[None, :] - 1,
-                              len(data.episode_last) - 1)  # clipped where not present
+    starts = data.context_starts[:, None]
+    last_frame = len(data.states) - 1
+    frame = np.minimum(starts + positions[None, :], last_frame)  # (C, P), clipped where absent
+    frame_before = np.minimum(starts + positions[None, :] - 1, last_frame)
     transition = present & ~data.episode_last[frame_before]  # p-1 -> p inside an episode
-    for key in ("mu", "running"):
+
+    out["state"] = data.states[frame].astype(np.float64)  # (C, P, S)
+    # mean of s_0..s_p: a cumulative sum with a leading zero row, read at both ends
+    cumulative = np.concatenate([np.zeros((1, data.state_dim)),
+                                 np.cumsum(data.states, 0, dtype=np.float64)])
+    out["state_running"] = ((cumulative[frame + 1] - cumulative[data.context_starts[:, None]])
+                            / (positions[None, :, None] + 1.0))
+    copy, source = _last_seen_reward(data, frame)
+    copy = np.where(source >= starts, copy, np.nan)  # never a reward of another context
+    reward_mean, reward_std = (float(belief.reward_mean), float(belief.reward_std))
+    out["reward_copy"] = (copy - reward_mean) / reward_std
+    for key in ("mu", "running", "kl", "state", "state_running"):
         out[key][~present] = np.nan
-    for key in ("reward_pred", "reward_target"):
+    for key in ("reward_pred", "reward_target", "reward_copy"):
         out[key][~transition] = np.nan
     return Readout(**out)
 
@@ -283,6 +344,46 @@ def _check_positions(positions: Sequence[int], data: ContextData,
     return kept
 
 
+def _gain(joint: float | None, alone: float | None) -> float | None:
+    return None if joint is None or alone is None else joint - alone
+
+
+def _figures(readout: Readout, i: int, here: np.ndarray, labels: np.ndarray, fold: np.ndarray,
+             goals: np.ndarray | None, n_classes: int | None) -> dict[str, float | int | None]:
+    """Every figure at position index ``i`` over the contexts ``here`` (accuracy only with
+    ``n_classes``; goal figures None without ``goals``, (C, P, 3) at the positions)."""
+    figures: dict[str, float | int | None] = {}
+    mu, running = readout.mu[here, i], readout.running[here, i]
+    if n_classes is not None:
+        figures["accuracy"] = cross_val_accuracy(mu, labels[here], fold[here], n_classes)
+        figures["accuracy_mean"] = cross_val_accuracy(running, labels[here], fold[here],
+                                                      n_classes)
+    if goals is None:
+        figures.update(dict.fromkeys(GOAL_METRICS))
+    else:
+        goal = goals[here, i]
+        ok = np.isfinite(goal).all(1)
+
+        def r2(*features: np.ndarray) -> float | None:
+            return cross_val_r2(np.concatenate(features, axis=1)[ok], goal[ok], fold[here][ok])
+
+        state, history = readout.state[here, i], readout.state_running[here, i]
+        for suffix, latent, states in (("", mu, (state,)), ("_mean", running, (state, history))):
+            alone, joint = r2(*states), r2(*states, latent)
+            figures.update({f"goal_r2{suffix}": r2(latent), f"goal_r2_state{suffix}": alone,
+                            f"goal_r2_joint{suffix}": joint,
+                            f"goal_gain{suffix}": _gain(joint, alone)})
+    target, pred = readout.reward_target[here, i], readout.reward_pred[here, i]
+    copy = readout.reward_copy[here, i]
+    has_target = np.isfinite(target)
+    both = has_target & np.isfinite(copy)
+    figures["reward_r2"] = r2_score(target[has_target], pred[has_target])
+    figures["reward_r2_copy"] = r2_score(target[both], copy[both])
+    kl = readout.kl[here, i]
+    figures["active_dims"] = int((kl.mean(0) > ACTIVE_KL).sum()) if len(kl) else None
+    return figures
+
+
 def probe_beliefs(belief: BeliefModel, data: ContextData,
                   positions: Sequence[int] = DEFAULT_POSITIONS, folds: int = DEFAULT_FOLDS,
                   seed: int = 0, batch_frames: int = BATCH_FRAMES) -> dict:
@@ -290,7 +391,8 @@ def probe_beliefs(belief: BeliefModel, data: ContextData,
 
     Returns a JSON-ready dict: each metric maps position -> value (None where it cannot be
     computed, e.g. one variation left at that position), positions no context reaches are left
-    out; ``goal_r2`` / ``goal_r2_mean`` are None when ``data`` has no goals.
+    out; every goal metric is None when ``data`` has no goals. ``per_task`` maps task ->
+    metric -> position -> value, the same figures (but accuracy) on each task's contexts.
     """
     if data.state_dim != belief.config.state_dim:
         raise ValueError(f"the dataset's states have {data.state_dim} dimensions, the model "
@@ -303,29 +405,34 @@ def probe_beliefs(belief: BeliefModel, data: ContextData,
     tasks = [str(t) for t in task_names]
     fold = grouped_folds(data.context_groups, labels, folds, seed)
     readout = read_beliefs(belief, data, kept, batch_frames)
-    has_goals = data.goals is not None and np.isfinite(data.goals).all(1).any()
+    goals = None
+    if data.goals is not None and np.isfinite(data.goals).all(1).any():
+        frames = np.minimum(data.context_starts[:, None] + np.asarray(kept)[None, :],
+                            len(data.goals) - 1)
+        goals = data.goals[frames].astype(np.float64)  # (C, P, 3)
 
     result: dict = {metric: {} for metric in METRICS}
     result["contexts"], result["variations"] = {}, {}
+    per_task: dict = {task: {metric: {} for metric in TASK_METRICS} for task in tasks}
     for i, p in enumerate(kept):
-        here = np.flatnonzero(data.context_lengths > p)
+        reaches = data.context_lengths > p
+        here = np.flatnonzero(reaches)
         result["contexts"][p] = len(here)
         result["variations"][p] = len(np.unique(data.context_groups[here]))
-        for name, feats in (("", readout.mu[here, i]), ("_mean", readout.running[here, i])):
-            result["accuracy" + name][p] = cross_val_accuracy(feats, labels[here], fold[here],
-                                                              len(tasks))
-            if has_goals:
-                goal = data.goals[data.context_starts[here] + p].astype(np.float64)
-                ok = np.isfinite(goal).all(1)
-                result["goal_r2" + name][p] = cross_val_r2(feats[ok], goal[ok], fold[here][ok])
-        target, pred = readout.reward_target[:, i], readout.reward_pred[:, i]
-        has_target = np.isfinite(target)
-        result["reward_r2"][p] = r2_score(target[has_target], pred[has_target])
-    if not has_goals:
-        result["goal_r2"] = result["goal_r2_mean"] = None
+        for metric, value in _figures(readout, i, here, labels, fold, goals,
+                                      len(tasks)).items():
+            result[metric][p] = value
+        for k, task in enumerate(tasks):
+            of_task = np.flatnonzero(reaches & (labels == k))
+            for metric, value in _figures(readout, i, of_task, labels, fold, goals,
+                                          None).items():
+                per_task[task][metric][p] = value
+    if goals is None:
+        for metrics in (result, *per_task.values()):
+            metrics.update(dict.fromkeys(GOAL_METRICS))
     majority = np.bincount(labels).max() / len(labels)
     result.update(chance=float(majority), tasks=tasks, positions=kept,
-                  folds=int(fold.max()) + 1, model_type=belief.model_type)
+                  folds=int(fold.max()) + 1, model_type=belief.model_type, per_task=per_task)
     return result
 
 
@@ -340,8 +447,12 @@ def probe_run(run: str | Path, dataset: str | Path, state_key: str = DEFAULT_STA
             **probe_beliefs(belief, data, positions, folds, seed)}
 
 
+PER_TASK_ROWS = ("goal_r2_state", "goal_r2_joint", "goal_gain", "reward_r2", "reward_r2_copy")
+
+
 def format_probe(result: dict) -> str:
-    """A text table: one row per metric, one column per position, then chance and sizes."""
+    """A text table: one row per metric, one column per position, then, with several tasks,
+    the goal and reward figures of each task, then chance and sizes."""
     positions = result["positions"]
     header = ["metric", *(f"p={p}" for p in positions)]
 
@@ -349,10 +460,17 @@ def format_probe(result: dict) -> str:
         value = None if values is None else values.get(p)
         return "-" if value is None else fmt.format(value)
 
-    rows = [header]
-    rows += [[m, *(cell(result[m], p) for p in positions)] for m in METRICS]
+    def metric_row(name: str, values: dict | None, metric: str) -> list[str]:
+        fmt = "{:d}" if metric == "active_dims" else "{:.3f}"
+        return [name, *(cell(values, p, fmt) for p in positions)]
+
+    rows = [header] + [metric_row(m, result[m], m) for m in METRICS]
     rows.append(["contexts", *(cell(result["contexts"], p, "{:d}") for p in positions)])
     rows.append(["variations", *(cell(result["variations"], p, "{:d}") for p in positions)])
+    per_task = result.get("per_task") or {}
+    if len(per_task) > 1:
+        for task, figures in per_task.items():
+            rows += [metric_row(f"{task}: {m}", figures[m], m) for m in PER_TASK_ROWS]
     widths = [max(len(row[j]) for row in rows) for j in range(len(header))]
     lines = ["  ".join(c.ljust(w) if j == 0 else c.rjust(w)
                        for j, (c, w) in enumerate(zip(row, widths, strict=True))).rstrip()
@@ -361,6 +479,9 @@ def format_probe(result: dict) -> str:
     footer = [f"chance accuracy (majority task): {result['chance']:.3f}; "
               f"{len(result['tasks'])} task(s): {', '.join(result['tasks'])}",
               f"{result['folds']} folds of held-out task variations; '-': not computable "
-              f"(no goals, constant target or too few variations)"]
+              f"(no goals, constant target or too few variations)",
+              "goal_gain = goal_r2_joint ([s_p, mu_p]) - goal_r2_state (s_p): what the belief "
+              "adds to the state; reward_r2 is evidence only above reward_r2_copy (the last "
+              "reward seen)"]
     head = [f"probe of {result['model_type']} belief" + (f": {title}" if title else "")]
     return "\n".join(head + lines + footer)

@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from craft_data.contexts import ContextData
-from craft_model import arrival_rewards, build_belief, save_belief
+from craft_model import BeliefModel, arrival_rewards, build_belief, save_belief
+from craft_model.configuration_belief import BeliefConfig
 from pipelines.probe import (
     cross_val_accuracy,
     cross_val_r2,
@@ -239,3 +240,67 @@ def test_probe_run_end_to_end(reach4, tmp_path, model):
     json.dumps(result)
     table = format_probe(result)
     assert table.splitlines()[1].split() == ["metric", "p=1", "p=10"]
+
+
+# ------------------------------------------------------------------ figures that cannot flatter
+
+
+class RewardMeanBelief(BeliefModel):
+    """A belief with a known answer: latent 0 is the mean of the arrival rewards seen so far
+    (std 0.1), the other latents are the prior. It reads no state at all."""
+
+    @property
+    def model_type(self) -> str:
+        return "reward-mean"
+
+    def _encode(self, states, reward_tokens, prev_actions):
+        rho, reset = reward_tokens[..., 0], reward_tokens[..., 1]
+        seen = 1.0 - reset
+        mean = ((rho * seen).cumsum(1) / seen.cumsum(1).clamp(min=1.0))[:, :-1]  # outputs 1..
+        L = self.config.latent_dim
+        mu = torch.zeros(*mean.shape, L)
+        mu[..., 0] = mean
+        logvar = torch.zeros_like(mu)
+        logvar[..., 0] = 2 * np.log(0.1)
+        return torch.cat([mu, logvar], dim=-1)
+
+
+def test_figures_on_contexts_whose_rewards_hold_the_goal_and_states_do_not():
+    """Rewards are the goal's x, constant along each context; states are noise. So the state
+    alone knows nothing of the goal, state and belief together know it (also at p = H, the
+    first frame of episode 2), copying the last reward is exact, and one latent is active."""
+    H = 15
+    data = synthetic(tasks=2, variations=10, lengths=(2 * H,), episode_len=H)
+    data.goals[:, 1] = 0.5  # only the goal's x varies (z is constant already)
+    data.next_rewards[:] = data.goals[:, 0]  # constant within a context
+    belief = RewardMeanBelief(BeliefConfig(state_dim=S, latent_dim=3))
+    result = probe_beliefs(belief, data, positions=(1, 5, H, H + 1))
+    for p in (5, H, H + 1):
+        assert result["goal_r2_state"][p] < 0.1  # noise
+        assert result["goal_r2_joint"][p] > 0.8  # the reward mean is the goal's x
+        assert result["goal_gain"][p] > 0.7
+        assert result["goal_gain_mean"][p] > 0.7
+        assert result["active_dims"][p] == 1
+    assert result["reward_r2_copy"][5] == pytest.approx(1.0)
+    assert result["reward_r2_copy"][H + 1] == pytest.approx(1.0)  # across the reset
+    assert result["reward_r2_copy"][1] is None  # nothing seen yet
+    assert result["reward_r2"][H] is None  # frame H - 1 ends episode 1: no transition
+    for task in ("task-0", "task-1"):
+        figures = result["per_task"][task]
+        assert figures["goal_gain"][H] > 0.7 and figures["goal_r2_state"][H] < 0.1
+        assert "accuracy" not in figures
+    table = format_probe(result)
+    assert "goal_gain" in table and "task-1: goal_r2_joint" in table
+
+
+def test_goal_gain_is_zero_where_the_state_shows_the_goal():
+    """The same rewards, but now the state carries the goal too: the belief adds nothing."""
+    H = 15
+    data = synthetic(tasks=1, variations=20, lengths=(2 * H,), episode_len=H)
+    data.next_rewards[:] = data.goals[:, 0]
+    data.states[:, :2] = data.goals[:, :2]
+    result = probe_beliefs(RewardMeanBelief(BeliefConfig(state_dim=S, latent_dim=3)), data,
+                           positions=(5, H))
+    for p in (5, H):
+        assert result["goal_r2_state"][p] > 0.95
+        assert abs(result["goal_gain"][p]) < 0.05
