@@ -1,19 +1,24 @@
-"""Cost of one incremental belief `step` against a full `infer` of the same context.
+"""Cost of one incremental CRAFT belief `step` against the memory floor of reading its cache.
 
-    python bench/belief_step.py --context 5000 --batch 1 10 [--kv-dtype float32 bfloat16]
+    python bench/belief_step.py [--contexts 2 1000 2500 5000] [--batch 4] [--threads 1]
+                                [--kv-dtype bfloat16 float32]
 
-For each batch size: fill a cache with context-1 steps, then time step number `context` (on a
-copy of the filled cache, so every repeat sees the same 4,999 cached tokens) and a full `infer`
-over all `context` frames, check that both give the same beliefs, and print the ratio. Each
-`--kv-dtype` is the dtype of the step's cached keys and values (`BeliefModel.start`); its rows
-show the step's cost and its largest difference from the float32 `infer`. Default model sizes
-are the paper's (CRAFT: d 256, 1 block, 4 heads, FFN 512).
+On the CPU a step at a long context is bound by reading the keys and values its three
+attentions cached. For each context length T and each `--kv-dtype` (the dtype of the cache,
+`BeliefModel.start`) it times the step that adds token T to a cache holding T - 1 tokens, and,
+in the same run, the floor: one `torch.bmm` that reads as many bytes as the step's attentions
+read (all cached keys and values of the T tokens, laid out as the cache is). It prints both,
+their ratio, and the fixed part of the step (the step at T = 2, where almost nothing is read).
+
+The timed caches are filled with random keys and values (the cost does not depend on them);
+separately, a run of `--check-len` real steps is compared with a float32 `infer` of the same
+frames, and its largest difference printed, so that every figure is of a step that computes the
+right numbers. Default model sizes are the paper's (d 256, 1 block, 4 heads, FFN 512).
 """
 
 from __future__ import annotations
 
 import argparse
-import copy
 import statistics
 import time
 
@@ -27,96 +32,127 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def timed(fn, device: torch.device, repeats: int) -> float:
-    """Median wall time of fn() in seconds, after one warm-up call."""
-    fn()
+def median_time(fn, device: torch.device, repeats: int, before=None) -> float:
+    """Median wall time of fn() in seconds over `repeats` calls after two warm-up calls;
+    before() (untimed) runs ahead of every call."""
     times = []
-    for _ in range(repeats):
+    for i in range(repeats + 2):
+        if before is not None:
+            before()
         sync(device)
         start = time.perf_counter()
         fn()
         sync(device)
-        times.append(time.perf_counter() - start)
+        if i >= 2:
+            times.append(time.perf_counter() - start)
     return statistics.median(times)
 
 
-def bench(model: str, context: int, batch: int, device: torch.device, repeats: int,
-          state_dim: int, action_dim: int, episode: int,
-          kv_dtype: torch.dtype | None = None) -> dict:
-    torch.manual_seed(0)
-    belief = build_belief(model, state_dim, action_dim,
-                          max_context_len=max(context, 10_000)).to(device).eval()
-    states = (torch.randn(batch, context, state_dim) * 0.05).cumsum(1).to(device)
-    actions = (torch.rand(batch, context, action_dim) * 2 - 1).to(device)
-    resets = torch.zeros(batch, context, dtype=torch.bool, device=device)
+def frames(batch: int, context: int, state_dim: int, episode: int, device: torch.device):
+    g = torch.Generator().manual_seed(0)
+    states = (torch.randn(batch, context, state_dim, generator=g) * 0.05).cumsum(1)
+    resets = torch.zeros(batch, context, dtype=torch.bool)
     resets[:, ::episode] = True
-    rho = arrival_rewards(torch.rand(batch, context, device=device), resets)
+    rho = arrival_rewards(torch.rand(batch, context, generator=g), resets)
+    return states.to(device), rho.to(device), resets.to(device)
 
+
+def check(belief, batch: int, length: int, kv_dtype: torch.dtype, device: torch.device,
+          state_dim: int, episode: int) -> float:
+    """Largest |difference| of `length` steps' beliefs (mu and std) from a float32 infer."""
+    states, rho, resets = frames(batch, length, state_dim, episode, device)
     with torch.inference_mode():
-        infer_s = timed(lambda: belief.infer(states, rho, resets, actions), device, repeats)
-        mu_full, std_full = belief.infer(states, rho, resets, actions)
-
+        mu, std = belief.infer(states, rho, resets)
     cache = belief.start(batch, kv_dtype=kv_dtype)
-    prev = torch.zeros(batch, action_dim, device=device)
-    step_mu = []
-    sync(device)
-    start = time.perf_counter()
-    for t in range(context - 1):
-        mu, _ = belief.step(cache, states[:, t], rho[:, t], resets[:, t], prev)
-        step_mu.append(mu)
-        prev = actions[:, t]
-    sync(device)
-    prefill_s = time.perf_counter() - start
+    diff = 0.0
+    for t in range(length):
+        mu_t, std_t = belief.step(cache, states[:, t], rho[:, t], resets[:, t])
+        diff = max(diff, (mu_t - mu[:, t]).abs().max().item(),
+                   (std_t - std[:, t]).abs().max().item())
+    return diff
 
-    t = context - 1
-    last = {}
 
-    # each timed step runs on its own copy of the filled cache, made outside the timing
-    copies = [copy.deepcopy(cache) for _ in range(repeats + 1)]
+def filled_cache(belief, batch: int, tokens: int, kv_dtype: torch.dtype):
+    """A cache whose rows hold `tokens` random keys and values."""
+    cache = belief.start(batch, kv_dtype=kv_dtype)
+    belief._grow(cache, tokens + 1)
+    g = torch.Generator().manual_seed(1)
+    for buf in cache.buffers.values():
+        buf.copy_(torch.randn(buf.shape, generator=g).to(buf.dtype))
+    cache.lengths.fill_(tokens)
+    return cache
 
-    def step_on_copy():
-        last["out"] = belief.step(copies.pop(), states[:, t], rho[:, t], resets[:, t], prev)
 
-    step_s = timed(step_on_copy, device, repeats)
-    mu_last, std_last = last["out"]
-    step_mu.append(mu_last)
-    diff = max((torch.stack(step_mu, 1) - mu_full).abs().max().item(),
-               (std_last - std_full[:, -1]).abs().max().item())
-    return dict(batch=batch, infer_s=infer_s, step_s=step_s, prefill_s=prefill_s,
-                ratio=infer_s / step_s, max_abs_diff=diff)
+def floor_seconds(cache, context: int, device: torch.device, repeats: int) -> tuple[float, int]:
+    """Seconds of one bmm reading what a step at `context` reads, and those bytes: every
+    buffer's first `context` slots as (rows, context, head_dim) matrices, each multiplied by
+    a row vector (the pattern of attention's weights times values, the fastest of the bmm
+    layouts that read them on a CPU)."""
+    rows, bytes_read, dtype, head = 0, 0, None, 0
+    for buf in cache.buffers.values():
+        B, H, _, hd = buf.shape
+        rows += B * H
+        bytes_read += B * H * context * hd * buf.element_size()
+        dtype, head = buf.dtype, hd
+    kv = torch.randn(rows, context, head, device=device).to(dtype)
+    p = torch.randn(rows, 1, context, device=device).to(dtype)
+    return median_time(lambda: torch.bmm(p, kv), device, repeats), bytes_read
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", default="craft", choices=["craft", "craft-sd", "gru",
-                                                             "varibad"])
-    parser.add_argument("--context", type=int, default=5000, help="tokens in the context")
-    parser.add_argument("--batch", type=int, nargs="+", default=[1, 10])
+    parser.add_argument("--contexts", type=int, nargs="+", default=[2, 1000, 2500, 5000],
+                        help="context lengths T: the timed step adds token T")
+    parser.add_argument("--batch", type=int, nargs="+", default=[4])
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--state-dim", type=int, default=39)
-    parser.add_argument("--action-dim", type=int, default=4)
     parser.add_argument("--episode", type=int, default=500, help="frames per episode")
-    parser.add_argument("--kv-dtype", nargs="+", default=["float32"],
+    parser.add_argument("--check-len", type=int, default=600,
+                        help="steps compared with a float32 infer (0: no check)")
+    parser.add_argument("--kv-dtype", nargs="+", default=["bfloat16", "float32"],
                         choices=["float32", "bfloat16"], help="dtype of the step's cache")
-    parser.add_argument("--threads", type=int, default=None,
-                        help="torch CPU threads (default: torch's choice); small per-step ops "
-                             "suffer badly from oversubscribed cores")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch CPU threads (0: torch's choice)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
-    print(f"{args.model}, context {args.context}, device {device}, "
-          f"torch {torch.__version__}, {torch.get_num_threads()} threads")
-    print(f"{'kv':>8} {'batch':>5} {'infer ms':>10} {'step ms':>9} {'ratio':>8} "
-          f"{'prefill s':>10} {'max |diff|':>11}")
+    torch.manual_seed(0)
+    belief = build_belief("craft", args.state_dim, 4,
+                          max_context_len=max(*args.contexts, 10_000)).to(device).eval()
+    print(f"craft step, device {device}, torch {torch.__version__}, "
+          f"{torch.get_num_threads()} threads")
+    print(f"{'kv':>8} {'batch':>5} {'T':>6} {'step ms':>8} {'floor ms':>9} {'MB read':>8} "
+          f"{'step/floor':>10}")
+    results = {}
     for batch in args.batch:
         for kv in args.kv_dtype:
-            r = bench(args.model, args.context, batch, device, args.repeats, args.state_dim,
-                      args.action_dim, args.episode, getattr(torch, kv))
-            print(f"{kv:>8} {r['batch']:>5} {r['infer_s'] * 1e3:>10.1f} "
-                  f"{r['step_s'] * 1e3:>9.2f} {r['ratio']:>7.0f}x {r['prefill_s']:>10.1f} "
-                  f"{r['max_abs_diff']:>11.2e}")
+            dtype = getattr(torch, kv)
+            for T in args.contexts:
+                cache = filled_cache(belief, batch, T - 1, dtype)
+                states, rho, resets = frames(batch, 1, args.state_dim, args.episode, device)
+                resets.zero_()
+
+                def step(cache=cache, states=states, rho=rho, resets=resets):
+                    belief.step(cache, states[:, 0], rho[:, 0], resets[:, 0])
+
+                def rewind(cache=cache, T=T):
+                    cache.lengths.fill_(T - 1)
+
+                step_s = median_time(step, device, args.repeats, rewind)
+                floor_s, nbytes = floor_seconds(cache, T, device, args.repeats)
+                results[batch, kv, T] = step_s
+                print(f"{kv:>8} {batch:>5} {T:>6} {step_s * 1e3:>8.3f} {floor_s * 1e3:>9.3f} "
+                      f"{nbytes / 1e6:>8.1f} {step_s / floor_s:>10.2f}")
+            if 2 in args.contexts:
+                print(f"{kv:>8} {batch:>5}  fixed part (step at T = 2): "
+                      f"{results[batch, kv, 2] * 1e3:.3f} ms")
+            if args.check_len:
+                diff = check(belief, batch, args.check_len, dtype, device, args.state_dim,
+                             args.episode)
+                print(f"{kv:>8} {batch:>5}  {args.check_len} steps vs float32 infer: "
+                      f"max |diff| {diff:.2e}")
 
 
 if __name__ == "__main__":
