@@ -63,6 +63,7 @@ from craft_data.shards import (
 )
 from craft_data.staging import load_staged
 from pipelines.cluster import check_backend, init_ray
+from pipelines.output_lock import locks_output
 from pipelines.progress import FrameProgress
 
 # Settings that decide a collection's content; a resume must match them exactly.
@@ -247,6 +248,7 @@ def check_existing(config: CollectConfig, settings: dict) -> bool:
     return False
 
 
+@locks_output
 def collect(config: CollectConfig, show_progress: bool = True) -> CollectResult:
     """Run (or resume) a collection; return what this call wrote."""
     silence_lerobot_logging()

@@ -68,6 +68,7 @@ from pipelines.finetune import (
     load_policy,
     torch_threads,
 )
+from pipelines.output_lock import locks_output
 from pipelines.pretrain import resolve_device
 from pipelines.progress import FrameProgress
 from pipelines.run_dir import last_checkpoint, write_json
@@ -649,6 +650,7 @@ def load_tasks(config: EvaluateConfig) -> list[TaskVariations]:
     return tasks
 
 
+@locks_output
 def evaluate(config: EvaluateConfig) -> dict:
     """Play every (task, variation), write REPORT_DIR's files, return the report."""
     device = resolve_device(config.device)

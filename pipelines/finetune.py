@@ -45,6 +45,7 @@ from craft_model.configuration_policy import PolicyConfig
 from craft_model.modeling_policy import ActorCritic
 from pipelines.cluster import check_backend, make_vector_env
 from pipelines.config_file import merge_options
+from pipelines.output_lock import locks_output
 from pipelines.ppo import PPOConfig, ReturnScaler, generalized_advantages, ppo_update
 from pipelines.pretrain import needs_actions, resolve_device, to_tensors
 from pipelines.progress import FrameProgress
@@ -690,6 +691,7 @@ def evaluate_agent(config: FinetuneConfig, eval_envs: dict[str, MetaVectorEnv],
             for k, v in stats.items() if k != "tasks"}
 
 
+@locks_output
 def finetune(config: FinetuneConfig) -> Path:
     """Train (or continue) the agent, and the belief where it learns; return the run dir."""
     run = config.out

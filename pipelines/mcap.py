@@ -57,6 +57,7 @@ from craft_data.mcap_io import (
     read_topics,
 )
 from craft_model import arrival_rewards, load_belief
+from pipelines.output_lock import locks_output
 from pipelines.run_dir import write_json
 
 IMPORT_FILE = Path("meta/craft_import.json")
@@ -288,6 +289,7 @@ def _episodes(recording: Recording) -> tuple[list[ImportedEpisode], int]:
     return out, short
 
 
+@locks_output
 def import_mcap(config: ImportConfig) -> ImportResult:
     """Read ``config.files`` into the new LeRobot dataset ``config.out``; nothing is written
     unless every file reads."""

@@ -35,6 +35,7 @@ from craft_data.contexts import (
 )
 from craft_model import MODEL_TYPES, BeliefModel, build_belief, load_belief, save_belief
 from pipelines.distributed import Ranks, weights_digest
+from pipelines.output_lock import locks_output
 from pipelines.probe import probe_beliefs
 from pipelines.progress import StepProgress
 from pipelines.run_dir import (
@@ -273,6 +274,7 @@ def restore(run: Path, config: PretrainConfig, device: torch.device, world_size:
     return belief, state
 
 
+@locks_output
 def pretrain(config: PretrainConfig) -> Path:
     """Train (or continue) a belief model; return the run directory.
 
