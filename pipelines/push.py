@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from craft_data.collection_store import collection_status
-from craft_data.hub import REPO_ID, is_dataset_root
+from craft_data.hub import REPO_ID, is_dataset_root, resolve_dataset
 from craft_data.lerobot_io import open_dataset, silence_lerobot_logging
 from craft_model.checkpoint import CONFIG_NAME, WEIGHTS_NAME, checkpoint_dir, load_belief
 from pipelines.probe import METRICS, format_probe
@@ -57,6 +57,9 @@ class PushConfig:
         if not REPO_ID.match(self.repo_id):
             raise ValueError(f"--repo-id must be a hub repo id (owner/name), got "
                              f"{self.repo_id!r}")
+        if not self.path.exists() and REPO_ID.match(str(self.path)):
+            # a dataset repo id: where lerobot keeps it ($HF_LEROBOT_HOME/{repo_id} first)
+            self.path = resolve_dataset(str(self.path))
         if not self.path.exists():
             raise ValueError(f"{self.path}: no such file or directory")
 

@@ -8,7 +8,7 @@ import shutil
 
 import pytest
 import torch
-from conftest import run_craft
+from conftest import invoke_craft, run_craft
 
 from craft_data.hub import resolve_dataset
 from pipelines.info import dataset_info
@@ -219,3 +219,38 @@ def test_a_pickle_planted_in_the_snapshot_is_never_read(tmp_path, offline_hub):
                    if os.path.abspath(p).startswith(str(snapshot))}
     assert "config.json" in in_snapshot  # the hook saw the loader's reads
     assert in_snapshot <= {"config.json", "model.safetensors"}, in_snapshot
+
+
+def test_repo_id_opens_from_lerobots_dataset_home_first(small_collection, tmp_path,
+                                                        monkeypatch):
+    """lerobot's order: ``$HF_LEROBOT_HOME/{repo_id}`` (lerobot-record's output, a copy placed
+    by hand), then the hub cache; for info, pretrain, probe, export-mcap and push alike."""
+    from pipelines.push import PushConfig
+
+    home = tmp_path / "lerobot-home"
+    recorded = home / "someone" / "recorded"
+    shutil.copytree(small_collection, recorded)
+    monkeypatch.setenv("HF_LEROBOT_HOME", str(home))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    assert resolve_dataset("someone/recorded") == recorded
+    assert dataset_info("someone/recorded")["episodes"] == 4
+    assert PushConfig(path="someone/recorded", repo_id="someone/recorded").path == recorded
+
+    # in both places: the dataset home wins, as in lerobot
+    place_in_hub_cache(small_collection, home, "someone/recorded")
+    assert resolve_dataset("someone/recorded") == recorded
+    shutil.rmtree(recorded)
+    assert resolve_dataset("someone/recorded").is_relative_to(home / "hub")
+
+
+def test_a_repo_id_found_nowhere_names_every_place_looked_at(tmp_path, monkeypatch):
+    home = tmp_path / "lerobot-home"
+    (home / "nobody" / "nothing").mkdir(parents=True)  # there, but no dataset
+    monkeypatch.setenv("HF_LEROBOT_HOME", str(home))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    result = invoke_craft("info", "nobody/nothing")
+    assert result.exit_code == 2
+    (line,) = result.output.strip().splitlines()
+    assert "nobody/nothing (no such directory)" in line
+    assert f"{home / 'nobody' / 'nothing'} (no meta/info.json there)" in line
+    assert f"the hub cache {home / 'hub'}" in line
