@@ -94,6 +94,9 @@ def collect(
         help="local (worker processes) or ray (shards of meta-episodes as Ray tasks).")] =
         "local",
     ray_address: RayAddress = None,
+    relabel: Annotated[int, typer.Option(
+        help="K: also record each step's reward under the goals of K other variations of its "
+             "task and split (BOReL's reward relabelling; 0: off).")] = 0,
     config: Annotated[Path | None, typer.Option(help=CONFIG_HELP.format("collect"))] = None,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
@@ -107,7 +110,7 @@ def collect(
         meta_episodes=meta_episodes, episodes_per_meta=episodes_per_meta, max_steps=max_steps,
         noise=parse_floats(noise, "--noise"), policy=policy, record_actions=actions,
         workers=workers, seed=seed, resume=resume, commit_every_frames=commit_every,
-        backend=backend, ray_address=ray_address)
+        backend=backend, ray_address=ray_address, relabel=relabel)
     given = given_options(ctx, config, values, {"record_actions": "actions",
                                                  "commit_every_frames": "commit_every"})
     file_config = config
@@ -192,9 +195,9 @@ def pretrain(
     state_key: Annotated[str, typer.Option(help="Column holding the state.")] =
         "observation.state",
     reward_key: Annotated[str, typer.Option(help="Column holding the reward.")] = "next.reward",
-    decode: Annotated[str, typer.Option(
-        help="next (the paper's ELBO) or all (also past and future rewards, as VariBAD).")] =
-        "next",
+    decode: Annotated[str | None, typer.Option(
+        help="next (the paper's ELBO) or all (also past and future rewards, as VariBAD); "
+             "default: the model's own (all for varibad, next for the others).")] = None,
     log_every: Annotated[int, typer.Option(help="Steps between metrics lines.")] = 10,
     checkpoint_every: Annotated[int, typer.Option(help="Steps between checkpoints.")] = 500,
     model: Annotated[list[str] | None, typer.Option(

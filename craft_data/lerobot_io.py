@@ -45,10 +45,16 @@ def _feature(dtype: str, shape: tuple[int, ...], names: list[str] | None = None)
     return {"dtype": dtype, "shape": shape, "names": names}
 
 
+# With ``craft collect --relabel K``: the rewards, goals and variations of K other variations
+# of the frame's task, the same states relabelled (BOReL's reward relabelling).
+RELABEL_COLUMNS = ("next.reward_relabel", "observation.goal_relabel", "variation_index_relabel")
+
+
 def collection_features(state_dim: int, action_dim: int, record_actions: bool,
-                        noise_column: bool = True) -> dict:
+                        noise_column: bool = True, relabel: int = 0) -> dict:
     """The LeRobot feature spec of a ``craft collect`` dataset (``noise_column`` False: a
-    learner's experience, whose actions are sampled, not noised)."""
+    learner's experience, whose actions are sampled, not noised; ``relabel`` K > 0: the
+    :data:`RELABEL_COLUMNS`, K of each a frame)."""
     features = {
         "observation.state": _feature("float32", (state_dim,)),
         # Privileged: where the hidden goal was. For probes and analysis, never a model input.
@@ -65,6 +71,12 @@ def collection_features(state_dim: int, action_dim: int, record_actions: bool,
         features[name] = _feature(dtype, (1,))
     if noise_column:
         features["action_noise"] = _feature("float32", (1,))
+    if relabel:
+        features |= {
+            "next.reward_relabel": _feature("float32", (relabel,)),
+            "observation.goal_relabel": _feature("float32", (relabel, 3)),
+            "variation_index_relabel": _feature("int64", (relabel,)),
+        }
     return features
 
 

@@ -7,6 +7,12 @@ r_{t+1}, done_{t+1}, success_{t+1} (LeRobot's ``next.*`` convention).
 The scripted policy is shown the true goal (MetaWorld's ML benchmarks zero it in the
 observation, and 6 of the 15 ML-10 policies then fail); the recorded ``observation.state``
 always has the goal zeroed, as a meta-RL agent sees it, and the goal goes to its own column.
+
+Reward relabelling (BOReL, Dorfman et al. 2021): a spec may name other variations of its task;
+at every step the rollout also asks the env's own reward function what the same step would have
+earned had the goal been each of theirs (``next.reward_relabel``), without touching the real
+step. A belief trained on those cannot read the goal off where the arm went: only the rewards
+tell the relabelled contexts apart.
 """
 
 from __future__ import annotations
@@ -42,6 +48,9 @@ class MetaEpisodeSpec:
     noise: float
     policy: str
     seed: int
+    # (variation_index, task) of other variations of the same task and split whose goals the
+    # rewards are relabelled with; empty: no relabelling
+    relabels: tuple[tuple[int, metaworld.Task], ...] = ()
 
     def rng_seed(self) -> np.random.SeedSequence:
         # Keyed by what the meta-episode is, not by its position: adding tasks or variations to a
@@ -51,12 +60,34 @@ class MetaEpisodeSpec:
                                                             self.meta_episode))
 
 
+# A separate key for the relabel draw: the rollout's own stream (noise, random actions) must
+# not change when relabelling is switched on.
+RELABEL_KEY = zlib.crc32(b"relabel")
+
+
+def relabel_draw(seed: int, task_name: str, variation_index: int, meta_episode: int,
+                 candidates: list[int], k: int) -> list[int]:
+    """``k`` distinct variation indices of ``candidates`` (never ``variation_index``) for one
+    meta-episode's relabels, ascending; keyed like :meth:`MetaEpisodeSpec.rng_seed`, so the
+    same collection settings always draw the same ones."""
+    others = sorted(c for c in candidates if c != variation_index)
+    if k > len(others):
+        raise ValueError(f"--relabel {k} needs {k} other variations of {task_name}, "
+                         f"there are {len(others)}")
+    sequence = np.random.SeedSequence(seed, spawn_key=(
+        zlib.crc32(task_name.encode()), variation_index, meta_episode, RELABEL_KEY))
+    rng = np.random.default_rng(sequence)
+    return sorted(int(others[i]) for i in rng.choice(len(others), k, replace=False))
+
+
 class _EnvCache:
     """One environment per task class per process: construction costs far more than set_task."""
 
     def __init__(self) -> None:
         self._envs: dict[str, object] = {}
         self._policies: dict[str, object] = {}
+        self._goal_envs: dict[str, object] = {}
+        self._goals: dict[tuple[str, bytes], np.ndarray] = {}
 
     def get(self, task_name: str):
         if task_name not in self._envs:
@@ -64,8 +95,47 @@ class _EnvCache:
             self._policies[task_name] = ENV_POLICY_MAP[task_name]()
         return self._envs[task_name], self._policies[task_name]
 
+    def goal(self, task_name: str, task: metaworld.Task) -> np.ndarray:
+        """The goal (``_target_pos``) that a reset of ``task`` gives: MetaWorld freezes each
+        variation's random vector, so every reset of it gives the same goal. Found with an env
+        of its own, so that the rollout's env is never reset or re-tasked for it."""
+        key = (task_name, task.data)  # the variation itself, whatever the benchmark's seed
+        if key not in self._goals:
+            if task_name not in self._goal_envs:
+                self._goal_envs[task_name] = ALL_V3_ENVIRONMENTS[task_name]()
+            env = self._goal_envs[task_name]
+            env.set_task(task)
+            env.reset()
+            self._goals[key] = np.array(env._target_pos, np.float64)
+        return self._goals[key]
+
 
 _CACHE = _EnvCache()
+
+
+def relabelled_rewards(env, obs: np.ndarray, action: np.ndarray,
+                       goals: np.ndarray) -> np.ndarray:
+    """What the step that just returned ``obs`` after ``action`` would have earned had the goal
+    been each row of ``goals`` (K, 3): the env's own ``evaluate_state`` (what ``step`` calls)
+    with ``_target_pos``, the attribute through which the goal enters every v3 reward, set to
+    each goal in turn. Whatever the evaluation changes on the env is put back, so the next real
+    step is the one it would have been without relabelling."""
+    rewards = np.zeros(len(goals), np.float32)
+    if env._did_see_sim_exception:  # the real step then earns 0 without asking the reward
+        return rewards
+    saved = dict(vars(env))  # a reward may cache a margin on first use (bin-picking)
+    observation = np.array(obs, np.float64)
+    try:
+        for j, goal in enumerate(goals):
+            env._target_pos = goal.copy()
+            if not env._partially_observable:  # a fully observable step shows its goal
+                observation[GOAL_SLICE] = goal
+            rewards[j] = env.evaluate_state(observation, action)[0]
+    finally:
+        for name in [n for n in vars(env) if n not in saved]:
+            delattr(env, name)
+        vars(env).update(saved)
+    return rewards
 
 
 def scripted_action(policy, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
@@ -82,7 +152,9 @@ def run_meta_episode(spec: MetaEpisodeSpec) -> dict[str, np.ndarray]:
 
     Keys: ``observation.state`` (N, 39) float32 with the goal zeroed, ``observation.goal``
     (N, 3), ``action`` (N, 4), ``next.reward`` (N,), ``next.done`` (N,), ``next.success`` (N,),
-    ``episode_in_meta`` (N,) and ``frame_index`` (N,).
+    ``episode_in_meta`` (N,) and ``frame_index`` (N,); with K ``spec.relabels`` also
+    ``next.reward_relabel`` (N, K), ``observation.goal_relabel`` (N, K, 3) and
+    ``variation_index_relabel`` (N, K).
     """
     env, policy = _CACHE.get(spec.task_name)
     env.set_task(spec.task)
@@ -102,6 +174,14 @@ def run_meta_episode(spec: MetaEpisodeSpec) -> dict[str, np.ndarray]:
         "episode_in_meta": np.repeat(np.arange(spec.episodes), spec.max_steps),
         "frame_index": np.tile(np.arange(spec.max_steps), spec.episodes),
     }
+    relabel_goals = np.array([_CACHE.goal(spec.task_name, task)
+                              for _, task in spec.relabels]).reshape(-1, 3)
+    k = len(relabel_goals)
+    if k:
+        out["next.reward_relabel"] = np.empty((n, k), np.float32)
+        out["observation.goal_relabel"] = np.tile(relabel_goals.astype(np.float32), (n, 1, 1))
+        out["variation_index_relabel"] = np.tile(
+            np.array([v for v, _ in spec.relabels], np.int64), (n, 1))
     with warnings.catch_warnings():
         # MetaWorld's policies warn that their gains exceed the action bounds (the env clips).
         warnings.simplefilter("ignore", UserWarning)
@@ -122,6 +202,9 @@ def run_meta_episode(spec: MetaEpisodeSpec) -> dict[str, np.ndarray]:
                 out["action"][i] = action
                 obs, reward, _terminated, _truncated, info = env.step(action)
                 out["next.reward"][i] = reward
+                if k:
+                    out["next.reward_relabel"][i] = relabelled_rewards(env, obs, action,
+                                                                       relabel_goals)
                 out["next.success"][i] = bool(info["success"])
                 i += 1
             out["next.done"][i - 1] = True

@@ -48,6 +48,7 @@ from craft_data.rollout import (
     POLICIES,
     STATE_DIM,
     MetaEpisodeSpec,
+    relabel_draw,
     run_meta_episode,
     simulate_and_stage,
 )
@@ -68,7 +69,9 @@ from pipelines.progress import FrameProgress
 
 # Settings that decide a collection's content; a resume must match them exactly.
 IDENTITY_FIELDS = ("benchmark", "split", "variations", "meta_episodes", "episodes_per_meta",
-                   "max_steps", "noise", "policy", "record_actions", "seed")
+                   "max_steps", "noise", "policy", "record_actions", "seed", "relabel")
+# What a collection made before a setting existed recorded nothing for: its value then.
+IDENTITY_DEFAULTS = {"relabel": 0}
 
 
 @dataclass
@@ -90,6 +93,7 @@ class CollectConfig:
     repo_id: str = field(default="")
     backend: str = "local"  # local (worker processes) or ray (shards as Ray tasks)
     ray_address: str | None = None  # ray: auto, HOST:PORT, or None (a local instance)
+    relabel: int = 0  # K: rewards under K other variations' goals of the same task and split
 
     def __post_init__(self) -> None:
         self.out = Path(self.out)
@@ -115,6 +119,10 @@ class CollectConfig:
             raise ValueError(f"--noise values must be finite and >= 0, got {list(self.noise)}")
         if self.policy not in POLICIES:
             raise ValueError(f"unknown --policy {self.policy!r}; valid: {', '.join(POLICIES)}")
+        if not 0 <= self.relabel < self.variations:
+            raise ValueError(f"--relabel must be in 0..{self.variations - 1} (other variations "
+                             f"of a task among --variations {self.variations}), "
+                             f"got {self.relabel}")
         check_backend(self.backend, self.ray_address)
         if not self.repo_id:
             self.repo_id = f"local/{self.out.name}"
@@ -136,6 +144,8 @@ class CollectConfig:
                  f" --policy {self.policy} --seed {self.seed}")
         if not self.record_actions:
             flags += " --no-actions"
+        if self.relabel:
+            flags += f" --relabel {self.relabel}"
         return flags
 
     def backend_flags(self) -> str:
@@ -162,15 +172,24 @@ def meta_episode_specs(config: CollectConfig, tasks: list[TaskVariations]) -> li
     """Every meta-episode of the collection, in canonical order."""
     specs = []
     for task in tasks:
+        # relabels come from this task's variations of this split only: a train collection
+        # never carries a test variation's goal
+        covered = {task.first_variation_index + v: variation
+                   for v, variation in enumerate(task.variations)}
         for v, variation in enumerate(task.variations):
+            variation_index = task.first_variation_index + v
             for m in range(config.meta_episodes):
                 index = len(specs)
+                relabels = tuple(
+                    (r, covered[r]) for r in relabel_draw(config.seed, task.name, variation_index,
+                                                          m, list(covered), config.relabel)
+                ) if config.relabel else ()
                 specs.append(MetaEpisodeSpec(
                     index=index, task_name=task.name,
-                    variation_index=task.first_variation_index + v, meta_episode=m,
+                    variation_index=variation_index, meta_episode=m,
                     task=variation, episodes=config.episodes_per_meta,
                     max_steps=config.max_steps, noise=config.noise[index % len(config.noise)],
-                    policy=config.policy, seed=config.seed))
+                    policy=config.policy, seed=config.seed, relabels=relabels))
     return specs
 
 
@@ -190,6 +209,11 @@ def collection_settings(config: CollectConfig, tasks: list[TaskVariations]) -> d
         "collect_flags": config.flags(),
         "observation_note": "observation.state has the goal (dims 36-38) zeroed; "
                             "observation.goal is privileged and never a model input",
+        **({"relabel_note": f"next.reward_relabel: the reward of each step under the goals of "
+                            f"{config.relabel} other variations of the same task and split "
+                            "(variation_index_relabel, observation.goal_relabel), by the env's "
+                            "own evaluate_state with _target_pos set to that goal"}
+           if config.relabel else {}),
     }
 
 
@@ -217,7 +241,8 @@ def open_store(config: CollectConfig, tasks: list[TaskVariations]) -> Collection
     building = config.out.with_name(f".{config.out.name}.craft-creating")
     if not config.out.exists():
         shutil.rmtree(building, ignore_errors=True)  # a collection killed while being created
-        features = collection_features(STATE_DIM, ACTION_DIM, config.record_actions)
+        features = collection_features(STATE_DIM, ACTION_DIM, config.record_actions,
+                                       relabel=config.relabel)
         return CollectionStore.create(config.out, config.repo_id, features, settings,
                                       config.commit_every_frames)
     if check_existing(config, settings):
@@ -235,7 +260,8 @@ def check_existing(config: CollectConfig, settings: dict) -> bool:
     if not config.resume:
         raise CollectionError(f"{config.out} exists; pass --resume to continue that collection, "
                               "or choose another OUT")
-    differing = [k for k in (*IDENTITY_FIELDS, "tasks") if existing.get(k) != settings[k]]
+    differing = [k for k in (*IDENTITY_FIELDS, "tasks")
+                 if existing.get(k, IDENTITY_DEFAULTS.get(k)) != settings[k]]
     if differing:
         shown = ", ".join(f"{k} {existing.get(k)!r} (asked {settings[k]!r})" for k in differing)
         raise CollectionError(f"{config.out} was collected with other settings: {shown}")
@@ -255,10 +281,10 @@ def collect(config: CollectConfig, show_progress: bool = True) -> CollectResult:
     tasks = load_tasks(config)
     if config.backend == "ray":
         return collect_on_ray(config, tasks, show_progress)
+    specs = meta_episode_specs(config, tasks)  # may refuse (--relabel): before any writing
     store = open_store(config, tasks)
     if store is None:
         return CollectResult(config.out, 0, 0, 0.0)
-    specs = meta_episode_specs(config, tasks)
     frames_per_meta = config.episodes_per_meta * config.max_steps
     start = time.perf_counter()
     first = store.written
@@ -304,14 +330,15 @@ def shard_count(config: CollectConfig, remaining: int) -> int:
 
 
 def collect_shard(specs: list[MetaEpisodeSpec], record_actions: bool,
-                  repo_id: str) -> dict[str, bytes]:
+                  repo_id: str, relabel: int = 0) -> dict[str, bytes]:
     """Ray task: ``specs`` (consecutive meta-episodes) as a finished LeRobot dataset, built in
     a temporary directory of the worker's machine and returned as its files' bytes."""
     silence_lerobot_logging()
     with shard_build_dir() as tmp:
         root = tmp / "shard"
         dataset = create_dataset(root, repo_id,
-                                 collection_features(STATE_DIM, ACTION_DIM, record_actions))
+                                 collection_features(STATE_DIM, ACTION_DIM, record_actions,
+                                                     relabel=relabel))
         for spec in specs:
             for columns in _split_episodes(spec, run_meta_episode(spec), record_actions):
                 save_episode_arrays(dataset, spec.task_name, columns)
@@ -335,7 +362,8 @@ def collect_on_ray(config: CollectConfig, tasks: list[TaskVariations],
     ray = init_ray(config.ray_address) if queue else None  # refused before OUT is written
     if not config.out.exists():
         create_sharded(config.out, config.repo_id,
-                       collection_features(STATE_DIM, ACTION_DIM, config.record_actions),
+                       collection_features(STATE_DIM, ACTION_DIM, config.record_actions,
+                                           relabel=config.relabel),
                        SETTINGS_FILE, settings)
     if queue:
         run_shard = ray.remote(num_cpus=1, max_retries=SHARD_RETRIES)(collect_shard)
@@ -350,7 +378,7 @@ def collect_on_ray(config: CollectConfig, tasks: list[TaskVariations],
                 while queue and len(pending) < config.workers:
                     first, end = queue.pop(0)
                     ref = run_shard.remote(specs[first:end], config.record_actions,
-                                           config.repo_id)
+                                           config.repo_id, config.relabel)
                     pending[ref] = (first, end)
                 (ref,), _ = ray.wait(list(pending), num_returns=1)
                 first, end = pending.pop(ref)
