@@ -195,9 +195,9 @@ def pretrain(
     state_key: Annotated[str, typer.Option(help="Column holding the state.")] =
         "observation.state",
     reward_key: Annotated[str, typer.Option(help="Column holding the reward.")] = "next.reward",
-    decode: Annotated[str | None, typer.Option(
-        help="next (the paper's ELBO) or all (also past and future rewards, as VariBAD); "
-             "default: the model's own (all for varibad, next for the others).")] = None,
+    decode: Annotated[str, typer.Option(
+        help="next (the paper's ELBO) or all (also past and future rewards, as VariBAD).")] =
+        "next",
     log_every: Annotated[int, typer.Option(help="Steps between metrics lines.")] = 10,
     checkpoint_every: Annotated[int, typer.Option(help="Steps between checkpoints.")] = 500,
     model: Annotated[list[str] | None, typer.Option(
