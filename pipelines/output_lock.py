@@ -50,13 +50,13 @@ def _holder(path: Path) -> str:
     return "pid unknown"
 
 
-def _cannot_create(out: Path, err: OSError) -> ValueError:
-    where = err.filename or out
+def _cannot_create(out: Path, err: OSError, where: Path | None = None) -> ValueError:
+    where = where or err.filename or out
     reason = err.strerror or str(err)
     if err.errno == errno.ENOTDIR:
         reason = "a file is in the way (not a directory)"
     elif err.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
-        reason = f"{reason} (a read-only place)"
+        reason = f"a read-only place ({reason.lower()})"
     return ValueError(f"cannot create {out}: {where}: {reason}")
 
 
@@ -94,8 +94,8 @@ def _acquire(path: Path, out: Path) -> int:
     while True:
         try:
             fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
-        except OSError as err:
-            raise _cannot_create(out, err) from None
+        except OSError as err:  # the lock file goes where OUT goes: name that directory
+            raise _cannot_create(out, err, path.parent) from None
         try:
             fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as err:

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from craft_data.collection_store import collection_status
+from craft_data.frames import read_info
 from craft_data.hub import REPO_ID, is_dataset_root, resolve_dataset
 from craft_data.lerobot_io import open_dataset, silence_lerobot_logging
 from craft_model.checkpoint import CONFIG_NAME, WEIGHTS_NAME, checkpoint_dir, load_belief
@@ -110,6 +111,7 @@ def open_dataset_for_push(root: Path, repo_id: str):
         raise ValueError(f"{root} is an unfinished collection ({status.committed} of "
                          f"{status.total} meta-episodes written); finish it with craft collect "
                          "--resume before pushing")
+    read_info(root)  # a malformed meta/info.json is named here, not deep inside lerobot
     try:
         return open_dataset(root, repo_id)
     except Exception as e:  # noqa: BLE001 - lerobot's many error types, reported in one line
