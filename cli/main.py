@@ -184,6 +184,9 @@ def pretrain(
         help="Contexts per update (per process under torchrun).")] = 10,
     context_len: Annotated[int | None, typer.Option(
         help="Tokens per training window (default: a whole meta-episode).")] = None,
+    relabel: Annotated[bool, typer.Option(
+        help="Also train on each meta-episode's relabelled rewards (datasets of craft collect "
+             "--relabel K): 1 + K contexts from the same states.")] = False,
     lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-3,
     device: Annotated[str, typer.Option(
         help="auto, cpu or cuda[:N] (under torchrun: cuda, each process its LOCAL_RANK's "
@@ -216,6 +219,7 @@ def pretrain(
         resume=resume, state_key=state_key, reward_key=reward_key, decode=decode,
         log_every=log_every, checkpoint_every=checkpoint_every,
         model=parse_overrides(model or []))
+    values["relabel"] = relabel
     given = given_options(ctx, config, values)
     file_config = config
     config = run_or_fail(lambda: merge_options("pretrain", PretrainConfig, given, file_config,

@@ -8,6 +8,11 @@ only the columns named, so image and video columns are never decoded.
 Frame t holds s_t and ``next.reward`` r_{t+1} (LeRobot's convention); ``resets[t]`` says s_t is
 the first state of an episode; ``episode_last[t]`` says the pair (t, t+1) crosses an episode
 boundary and is no transition (its reward is still r_{t+1} of the episode's last step).
+
+Relabelled views (``with_relabels``, datasets of ``craft collect --relabel K``): a context's
+view 0 is its own rewards; views 1..K are the same states with ``next.reward_relabel``, the
+rewards the same steps would have earned under K other variations' goals of the same task
+(BOReL's reward relabelling). The states are stored once; a view only picks the reward column.
 """
 
 from __future__ import annotations
@@ -24,6 +29,12 @@ DEFAULT_STATE_KEY = "observation.state"
 DEFAULT_REWARD_KEY = "next.reward"
 ACTION_KEY = "action"
 GOAL_KEY = "observation.goal"
+RELABEL_REWARD_KEY = "next.reward_relabel"
+RELABEL_GOAL_KEY = "observation.goal_relabel"
+RELABEL_VARIATION_KEY = "variation_index_relabel"
+# a relabelled view whose goal's variation has no context of its own in the data: it can be
+# in no validation split, so it is never held out
+UNSEEN_GROUP = -2
 
 
 @dataclass
@@ -41,6 +52,10 @@ class ContextData:
     actions: np.ndarray | None = None  # (N, A) float32 where the datasets have them
     goals: np.ndarray | None = None  # (N, 3): privileged, for probes only
     sources: list[str] = field(default_factory=list)
+    # with_relabels: K relabelled views of every context (see the module docstring)
+    relabel_rewards: np.ndarray | None = None  # (N, K) float32, r_{t+1} under view k+1's goal
+    relabel_goals: np.ndarray | None = None  # (N, K, 3) (with goals): privileged, as goals
+    relabel_groups: np.ndarray | None = None  # (C, K) int64: the group of view k+1's goal
 
     @property
     def state_dim(self) -> int:
@@ -69,6 +84,24 @@ class ContextData:
         is_val = np.isin(self.context_groups, val_groups)
         return np.flatnonzero(~is_val), np.flatnonzero(is_val)
 
+    def views(self, contexts: np.ndarray, held_out_groups: np.ndarray | None = None
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """(context, view) pairs of ``contexts``, as two arrays: each context's own rewards
+        (view 0) and, with relabels, its views 1..K, less those whose goal is of a group in
+        ``held_out_groups`` (a validation variation's goal must not reach training through
+        another variation's states)."""
+        contexts = np.asarray(contexts, np.int64)
+        if self.relabel_groups is None:
+            return contexts, np.zeros(len(contexts), np.int64)
+        k = self.relabel_groups.shape[1]
+        groups = self.relabel_groups[contexts]  # (M, K)
+        usable = np.ones((len(contexts), 1 + k), bool)
+        usable[:, 1:] = groups != -1  # -1: padding, a dataset with fewer relabels
+        if held_out_groups is not None:
+            usable[:, 1:] &= ~np.isin(groups, held_out_groups)
+        rows, views = np.nonzero(usable)
+        return contexts[rows], views.astype(np.int64)
+
     def select(self, contexts: np.ndarray) -> ContextData:
         """A ContextData of only ``contexts`` (their frames copied, in order)."""
         frames = self.frame_indices(contexts)
@@ -80,7 +113,12 @@ class ContextData:
             context_lengths=lengths, context_tasks=[self.context_tasks[c] for c in contexts],
             context_groups=self.context_groups[contexts],
             actions=None if self.actions is None else self.actions[frames],
-            goals=None if self.goals is None else self.goals[frames], sources=self.sources)
+            goals=None if self.goals is None else self.goals[frames], sources=self.sources,
+            relabel_rewards=None if self.relabel_rewards is None
+            else self.relabel_rewards[frames],
+            relabel_goals=None if self.relabel_goals is None else self.relabel_goals[frames],
+            relabel_groups=None if self.relabel_groups is None
+            else self.relabel_groups[contexts])
 
     def frame_indices(self, contexts: np.ndarray) -> np.ndarray:
         return np.concatenate([np.arange(self.context_starts[c],
@@ -137,12 +175,18 @@ def load_contexts(
     reward_key: str = DEFAULT_REWARD_KEY,
     with_actions: bool = False,
     with_goals: bool = False,
+    with_relabels: bool = False,
 ) -> ContextData:
     """Read ``datasets`` (local directories or hub repo ids) into one :class:`ContextData`.
 
     ``with_actions`` requires the ``action`` column in every dataset (models that decode states
     from actions). ``with_goals`` reads ``observation.goal`` where present (probes).
+    ``with_relabels`` requires the relabel columns of ``craft collect --relabel`` in every
+    dataset and reads them as relabelled views (datasets with fewer relabels are padded).
     """
+    if with_relabels and reward_key != DEFAULT_REWARD_KEY:
+        raise ValueError(f"relabelled rewards are those of {DEFAULT_REWARD_KEY!r}; they cannot "
+                         f"go with the reward column {reward_key!r}")
     parts = []
     group_offset = 0
     for name in datasets:
@@ -159,6 +203,14 @@ def load_contexts(
                     if k in features]
         if with_goals and GOAL_KEY in features:
             optional.append(GOAL_KEY)
+        if with_relabels:
+            if RELABEL_REWARD_KEY not in features or RELABEL_VARIATION_KEY not in features:
+                raise ValueError(f"{name} has no relabelled rewards ({RELABEL_REWARD_KEY}); "
+                                 "collect it with craft collect --relabel K, or train on it "
+                                 "without --relabel")
+            optional += [RELABEL_REWARD_KEY, RELABEL_VARIATION_KEY]
+            if with_goals and RELABEL_GOAL_KEY in features:
+                optional.append(RELABEL_GOAL_KEY)
         columns = [state_key, reward_key, "episode_index", "task_index", *optional]
         if with_actions:
             columns.append(ACTION_KEY)
@@ -166,6 +218,8 @@ def load_contexts(
         episode = cols["episode_index"].reshape(-1)
         _check_finite(state_key, cols[state_key], episode, str(name))
         _check_finite(reward_key, cols[reward_key], episode, str(name))
+        if with_relabels:
+            _check_finite(RELABEL_REWARD_KEY, cols[RELABEL_REWARD_KEY], episode, str(name))
         tasks = read_tasks(root)
         parts.append((str(name), cols, episode, tasks, group_offset))
         group_offset += int(episode.max()) + 1
@@ -173,7 +227,55 @@ def load_contexts(
     state_dims = {p[1][state_key].shape[1] for p in parts}
     if len(state_dims) > 1:
         raise ValueError(f"the datasets' {state_key} sizes differ: {sorted(state_dims)}")
-    return _assemble(parts, state_key, reward_key, with_actions, with_goals)
+    data = _assemble(parts, state_key, reward_key, with_actions, with_goals)
+    if with_relabels:
+        _add_relabels(data, parts, with_goals)
+    return data
+
+
+def _add_relabels(data: ContextData, parts, with_goals: bool) -> None:
+    """The relabelled views of every part, padded to the most relabels of any part (padding:
+    group -1, rewards NaN, never a view)."""
+    k = max(p[1][RELABEL_REWARD_KEY].shape[1] for p in parts)
+    rewards, goals, groups = [], [], []
+    first_context = 0
+    for _source, cols, episode, _tasks, _offset in parts:
+        n = len(episode)
+        own = cols[RELABEL_REWARD_KEY].astype(np.float32, copy=False)
+        reward = np.full((n, k), np.nan, np.float32)
+        reward[:, :own.shape[1]] = own
+        rewards.append(reward)
+        if with_goals:
+            goal = np.full((n, k, 3), np.nan, np.float32)
+            if RELABEL_GOAL_KEY in cols:
+                goal[:, :own.shape[1]] = cols[RELABEL_GOAL_KEY].reshape(n, own.shape[1], 3)
+            goals.append(goal)
+        # the part's contexts are the next ones of data, in order
+        starts = data.context_starts[first_context:] - data.context_starts[first_context]
+        starts = starts[starts < n]
+        contexts = np.arange(first_context, first_context + len(starts))
+        first_context += len(starts)
+        group = np.full((len(starts), k), -1, np.int64)
+        group[:, :own.shape[1]] = _relabel_groups(cols, starts, data.context_groups[contexts])
+        groups.append(group)
+    data.relabel_rewards = np.concatenate(rewards)
+    data.relabel_goals = np.concatenate(goals) if with_goals else None
+    data.relabel_groups = np.concatenate(groups)
+
+
+def _relabel_groups(cols: dict, starts: np.ndarray, context_groups: np.ndarray) -> np.ndarray:
+    """(C, K): the group of the context whose variation (same task) each relabelled view's goal
+    is; :data:`UNSEEN_GROUP` where the part has no context of that variation."""
+    relabel = cols[RELABEL_VARIATION_KEY].reshape(len(cols[RELABEL_REWARD_KEY]), -1)[starts]
+    if "variation_index" not in cols:
+        return np.full(relabel.shape, UNSEEN_GROUP, np.int64)
+    task = cols["task_index"].reshape(-1)[starts]
+    variation = cols["variation_index"].reshape(-1)[starts]
+    group_of = {(int(t), int(v)): int(g) for t, v, g in zip(task, variation, context_groups,
+                                                            strict=True)}
+    return np.array([[group_of.get((int(t), int(v)), UNSEEN_GROUP) for v in row]
+                     for t, row in zip(task, relabel, strict=True)], np.int64).reshape(
+                         relabel.shape)
 
 
 def _assemble(parts, state_key, reward_key, with_actions, with_goals) -> ContextData:
@@ -227,13 +329,16 @@ def _assemble(parts, state_key, reward_key, with_actions, with_goals) -> Context
 
 
 def sample_windows(data: ContextData, contexts: np.ndarray, batch_size: int, context_len: int,
-                   rng: np.random.Generator) -> Batch:
+                   rng: np.random.Generator, views: np.ndarray | None = None) -> Batch:
     """``batch_size`` random windows of at most ``context_len`` frames from ``contexts``.
 
     A window of a longer context starts at a random frame; a shorter context is taken whole and
-    padded at the end (``valid`` False).
+    padded at the end (``valid`` False). ``views`` (one per entry of ``contexts``, as
+    :meth:`ContextData.views` gives them): the rewards of that view, 0 the context's own; the
+    same random draws either way.
     """
-    chosen = contexts[rng.integers(0, len(contexts), batch_size)]
+    pick = rng.integers(0, len(contexts), batch_size)
+    chosen = contexts[pick]
     lengths = data.context_lengths[chosen]
     take = np.minimum(lengths, context_len)
     offsets = rng.integers(0, lengths - take + 1)
@@ -245,8 +350,14 @@ def sample_windows(data: ContextData, contexts: np.ndarray, batch_size: int, con
     resets[:, 0] = True  # a window starts a context: the belief starts from its prior
     last_in_window = t[None, :] == (take - 1)[:, None]
     target_mask = valid & ~data.episode_last[index] & ~last_in_window
+    rewards = data.next_rewards[index]
+    if views is not None:
+        view = views[pick]
+        rows = np.flatnonzero(view > 0)
+        if len(rows):
+            rewards[rows] = data.relabel_rewards[index[rows], (view[rows] - 1)[:, None]]
     return Batch(
-        states=data.states[index], next_rewards=np.where(valid, data.next_rewards[index], 0.0),
+        states=data.states[index], next_rewards=np.where(valid, rewards, 0.0),
         resets=resets, target_mask=target_mask, valid=valid,
         actions=None if data.actions is None else data.actions[index],
     )

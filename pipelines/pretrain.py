@@ -62,6 +62,8 @@ class PretrainConfig:
     steps: int = 2000  # optimiser updates
     batch_size: int = 10  # contexts per update (per process under torchrun)
     context_len: int | None = None  # tokens per window; None: a whole meta-episode
+    # also train on each context's relabelled views (datasets of craft collect --relabel K)
+    relabel: bool = False
     lr: float = 1e-3  # Adam, the paper's
     device: str = "auto"  # auto (CUDA with bf16 autocast when present), cpu, cuda, cuda:1
     val_fraction: float = 0.1  # share of task variations held out
@@ -142,16 +144,34 @@ class PretrainData:
     val: np.ndarray
     norm: Normalization
     context_len: int
+    # --relabel: the (context, view) pairs training windows come from (ContextData.views);
+    # None: the training contexts with their own rewards
+    train_views: tuple[np.ndarray, np.ndarray] | None = None
+
+    def train_windows(self, batch_size: int, rng: np.random.Generator) -> Batch:
+        """A batch of training windows; with relabels each (context, view) pair is equally
+        likely, so a context's own rewards are 1 in 1 + K of its windows."""
+        if self.train_views is None:
+            return sample_windows(self.data, self.train, batch_size, self.context_len, rng)
+        contexts, views = self.train_views
+        return sample_windows(self.data, contexts, batch_size, self.context_len, rng,
+                              views=views)
 
 
 def prepare_data(config: PretrainConfig) -> PretrainData:
     data = load_contexts(config.datasets, config.state_key, config.reward_key,
-                         with_actions=needs_actions(config.belief), with_goals=True)
+                         with_actions=needs_actions(config.belief), with_goals=True,
+                         with_relabels=config.relabel)
     train, val = data.split_by_group(config.val_fraction, config.seed)
     if len(train) == 0:
         raise ValueError("no training contexts left after holding out validation variations")
     context_len = config.context_len or data.max_context_len
-    return PretrainData(data, train, val, Normalization.of(data, train), context_len)
+    # A relabelled view carrying a held-out variation's goal stays out of training, as that
+    # variation's own contexts do. Validation scores the held-out contexts' own rewards only,
+    # and the statistics are those of the training contexts' own rewards: relabels of the same
+    # task have the same reward function, and so about the same scale.
+    views = data.views(train, np.unique(data.context_groups[val])) if config.relabel else None
+    return PretrainData(data, train, val, Normalization.of(data, train), context_len, views)
 
 
 # -- model ---------------------------------------------------------------------------------------
@@ -261,6 +281,10 @@ def restore(run: Path, config: PretrainConfig, device: torch.device, world_size:
     if checkpoint is None:
         raise ValueError(f"{run} has no checkpoint to resume from")
     check_same_settings(run, config.to_json(), RESUME_IDENTITY)
+    trained_relabel = json.loads((run / "config.json").read_text()).get("relabel", False)
+    if trained_relabel != config.relabel:  # runs from before the flag trained without
+        raise ValueError(f"{run} was trained with other settings: relabel {trained_relabel!r} "
+                         f"(asked {config.relabel!r})")
     # --batch-size is per process: another process count would be another run
     trained_by = json.loads((run / "config.json").read_text()).get("world_size", 1)
     if trained_by != world_size:
@@ -312,6 +336,8 @@ def _pretrain(config: PretrainConfig, ranks: Ranks, device: torch.device) -> Pat
             **config.to_json(), "model_config": dataclasses.asdict(belief.config),
             "data": {"frames": len(prepared.data.states), "contexts": prepared.data.num_contexts,
                      "train_contexts": len(prepared.train), "val_contexts": len(prepared.val),
+                     "train_views": len(prepared.train) if prepared.train_views is None
+                     else len(prepared.train_views[1]),
                      "context_len": prepared.context_len,
                      "tasks": sorted(set(prepared.data.context_tasks))},
             "device": str(device), "world_size": ranks.world_size,
@@ -329,8 +355,7 @@ def _pretrain(config: PretrainConfig, ranks: Ranks, device: torch.device) -> Pat
     with StepProgress(config.steps, start_step, config.show_progress and ranks.main,
                       "pretrain") as bar:
         for step in range(start_step + 1, config.steps + 1):
-            window = sample_windows(prepared.data, prepared.train, config.batch_size,
-                                    prepared.context_len, rng)
+            window = prepared.train_windows(config.batch_size, rng)
             losses = train_step(belief, optimizer, to_tensors(window, device), device,
                                 objective)
             tokens += int(window.valid.sum())
