@@ -75,7 +75,7 @@ def check(belief, batch: int, length: int, kv_dtype: torch.dtype, device: torch.
 def filled_cache(belief, batch: int, tokens: int, kv_dtype: torch.dtype):
     """A cache whose rows hold `tokens` random keys and values."""
     cache = belief.start(batch, kv_dtype=kv_dtype)
-    belief._grow(cache, tokens + 1)
+    belief.reserve(cache, tokens + 1)
     g = torch.Generator().manual_seed(1)
     for buf in cache.buffers.values():
         buf.copy_(torch.randn(buf.shape, generator=g).to(buf.dtype))

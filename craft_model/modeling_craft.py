@@ -11,7 +11,8 @@ inference keeps keys and values of the three attentions in a per-row cache, see 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import operator
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
@@ -55,34 +56,6 @@ class RotaryEmbedding(nn.Module):
         return self.rotate(x, *self.angles(positions))
 
 
-@dataclass
-class StepSlots:
-    """Where one incremental step's token goes in every row's cache and what it may attend
-    to: built once per step (`CraftBelief._slots`) and shared by every layer.
-
-    When all rows are at the same position (a rollout's environments step together), the
-    token is written with a slice and attends without masks; rows at different positions
-    (after a per-row `clear`) are indexed row by row and masked.
-    """
-
-    positions: Tensor  # (B, 1) long: this token's position in each row
-    n_max: int  # the largest position
-    aligned: bool  # every row is at n_max
-    cos: Tensor  # (B|1, 1, 1, d/2): RoPE angles at the token's positions
-    sin: Tensor
-    self_mask: Tensor | None  # (B, 1, 1, n_max + 1): own row's slots 0..position
-    cross_mask: Tensor | None  # (B, 1, 1, n_max): own row's slots < position
-
-    def write(self, cache: Tensor, value: Tensor) -> None:
-        """cache (B, H, C, d) <- value (B, H, 1, d) at each row's position."""
-        value = value[:, :, 0].to(cache.dtype)
-        if self.aligned:
-            cache[:, :, self.n_max] = value
-        else:
-            rows = torch.arange(cache.shape[0], device=cache.device)
-            cache[rows, :, self.positions[:, 0]] = value
-
-
 class RotaryAttention(nn.Module):
     """Multi-head attention whose queries, keys and values may come from different streams."""
 
@@ -110,18 +83,11 @@ class RotaryAttention(nn.Module):
     def v(self, x: Tensor) -> Tensor:
         return self._heads(self.value(x))
 
-    def q_at(self, x: Tensor, slots: StepSlots) -> Tensor:
-        return RotaryEmbedding.rotate(self._heads(self.query(x)), slots.cos, slots.sin)
-
-    def k_at(self, x: Tensor, slots: StepSlots) -> Tensor:
-        return RotaryEmbedding.rotate(self._heads(self.key(x)), slots.cos, slots.sin)
-
     def attend(self, q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None = None,
                is_causal: bool = False) -> Tensor:
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal,
                                            dropout_p=self.dropout if self.training else 0.0)
         B, H, T, hd = y.shape
-        y = y.to(self.proj.weight.dtype)  # a step's bf16 cache gives bf16 heads
         return self.resid_dropout(self.proj(y.transpose(1, 2).reshape(B, T, H * hd)))
 
 
@@ -159,17 +125,6 @@ class SelfAttentionBlock(AttentionBlock):
         x = x + a.attend(a.q(h, rope, pos), a.k(h, rope, pos), a.v(h), is_causal=True)
         return x + self.ffn(self.ln_2(x))
 
-    def step(self, x: Tensor, k_cache: Tensor, v_cache: Tensor, slots: StepSlots) -> Tensor:
-        """One token per row, x (B, 1, d) at `slots`; caches its key and value."""
-        h = self.ln_1(x)
-        a = self.attn
-        slots.write(k_cache, a.k_at(h, slots))
-        slots.write(v_cache, a.v(h))
-        q = a.q_at(h, slots).to(k_cache.dtype)
-        end = slots.n_max + 1
-        x = x + a.attend(q, k_cache[:, :, :end], v_cache[:, :, :end], mask=slots.self_mask)
-        return x + self.ffn(self.ln_2(x))
-
 
 class CrossAttentionBlock(AttentionBlock):
     """The one-step-shifted cross-attention: query at position i+1 (the state stream), keys
@@ -185,35 +140,89 @@ class CrossAttentionBlock(AttentionBlock):
         x = x + a.attend(q, a.k(keys, rope, pos), a.v(values), is_causal=True)
         return x + self.ffn(self.ln_2(x))
 
-    def step(self, x: Tensor, k_cache: Tensor, v_cache: Tensor, slots: StepSlots) -> Tensor:
-        """Query x (B, 1, d) at `slots` over each row's slots before its position."""
-        if slots.n_max == 0:
-            return x  # every row is at its context's first token: the caller uses the prior
-        a = self.attn
-        q = a.q_at(self.ln_1(x), slots).to(k_cache.dtype)
-        end = slots.n_max
-        x = x + a.attend(q, k_cache[:, :, :end], v_cache[:, :, :end], mask=slots.cross_mask)
-        return x + self.ffn(self.ln_2(x))
-
-    def cache_key(self, u_s: Tensor, k_cache: Tensor, slots: StepSlots) -> None:
-        slots.write(k_cache, self.attn.k_at(u_s, slots))
-
-    def cache_value(self, u_r: Tensor, v_cache: Tensor, slots: StepSlots) -> None:
-        slots.write(v_cache, self.attn.v(u_r))
-
 
 @dataclass
 class CraftCache(BeliefCache):
-    """Keys and values of every attention layer, (B, n_heads, capacity, head_dim) each, by name
-    ("state0.k", "reward0.v", "cross0.k", ...). Row b holds its context at slots
-    0..lengths[b]-1; slots beyond are stale and masked. Capacity starts at 256 and doubles, up
-    to max_context_len."""
+    """Keys and values of every attention layer, by name: "self{i}" (2, B, 2, n_heads,
+    capacity, head_dim) holds self-attention block i's keys and values (third axis) of the
+    state and reward streams (first axis); "cross{i}" (2, B, n_heads, capacity, head_dim) those
+    of cross-attention block i. Row b holds its context at slots 0..lengths[b]-1; slots beyond
+    are stale and masked. Capacity starts at 256 and doubles (or `CraftBelief.reserve`), up to
+    max_context_len; a step writes its token in place and attends to a slice of the buffers,
+    so it copies no cache."""
 
     buffers: dict[str, Tensor]
+    # (keys, values) views of each buffer as SDPA reads them, (rows, n_heads, capacity,
+    # head_dim), and the step's embedding input (2, B, width): made once, not per step
+    views: dict[str, tuple[Tensor, Tensor]] = field(default_factory=dict)
+    inputs: Tensor | None = None
 
     @property
     def capacity(self) -> int:
-        return next(iter(self.buffers.values())).shape[2]
+        return next(iter(self.buffers.values())).shape[-2]
+
+
+_VERSION = operator.attrgetter("_version")
+
+
+def _folded(linear: nn.Linear, norm: nn.LayerNorm | None = None) -> tuple[Tensor, Tensor]:
+    """(in, out) weight and (out,) bias of `linear(norm(x))` as an affine map of x normalised
+    without the norm's own affine (the LayerNorm's scale and shift go into the linear)."""
+    w, b = linear.weight, linear.bias
+    if b is None:
+        b = w.new_zeros(w.shape[0])
+    if norm is not None:
+        b = b + w @ norm.bias
+        w = w * norm.weight
+    return w.t().contiguous(), b
+
+
+def _stack(pairs: list[tuple[Tensor, Tensor]]) -> tuple[Tensor, Tensor]:
+    """[(w, b), ...] -> (n, in, out), (n, 1, out): one batched matmul for all of them."""
+    return torch.stack([w for w, _ in pairs]), torch.stack([b for _, b in pairs])[:, None]
+
+
+def _padded(w: Tensor, rows: int, cols: int) -> Tensor:
+    return F.pad(w, (0, cols - w.shape[-1], 0, rows - w.shape[0]))
+
+
+@dataclass
+class _StepWeights:
+    """A step's weights packed for few, large operations. The state and reward streams share
+    every shape after their embeddings (whose smaller reward side is zero-padded), so they are
+    stacked along a first axis of 2 and one batched matmul, norm or SDPA serves both;
+    LayerNorm affines are folded into the linears after them; query and key projections sit
+    side by side, so that one in-place rotation serves both; weights are (in, out), the
+    layout the CPU matmul reads fastest. Derived data, rebuilt whenever a parameter changes:
+    `key` holds a storage address and the sum of the parameters' version counters, which
+    every in-place update (an optimiser step, `load_state_dict`) increases."""
+
+    sources: list[Tensor]
+    key: tuple[int, int]
+    embed: tuple[Tensor, Tensor, Tensor, Tensor]  # (2, width, E), (2, 1, E), (2, E, d), (2, 1, d)
+    qkv: list[tuple[Tensor, Tensor]]  # per block: (2, d, 3d) [q k v], (2, 1, 3d)
+    proj: list[tuple[Tensor, Tensor]]  # (2, d, d), (2, 1, d)
+    ffn: list[tuple[Tensor, Tensor, Tensor, Tensor]]  # (2, d, F), (2, 1, F), (2, F, d), (2, 1, d)
+    final: tuple[Tensor, Tensor]  # ln_state and ln_reward: scales, shifts (2, 1, d)
+    # cross block 0: (3, d, d), (3, 1, d): its query from norm(u^s), keys from u^s, values
+    # from u^r; blocks 1..: keys and values (2, d, d), queries (d, d), (d,) from their input
+    cross_qkv: tuple[Tensor, Tensor]
+    cross_kv: list[Tensor]
+    cross_q: list[tuple[Tensor, Tensor]]
+    cross_proj: list[tuple[Tensor, Tensor]]
+    cross_ffn: list[tuple[Tensor, Tensor, Tensor, Tensor]]
+    head: tuple[Tensor, Tensor]  # ln_belief and psi: (d, 2L), (2L,)
+    cos: Tensor  # (max_context_len, 1, 2, head_dim / 2): [cos, cos] and [-sin, sin] of RoPE,
+    sin: Tensor  # see `_rotate_`
+
+
+def _rotate_(x: Tensor, cos: Tensor, sin: Tensor) -> None:
+    """Rotate x (..., head_dim) in place by RoPE at one position per row, with factors from
+    `_StepWeights.cos` and `.sin` (broadcastable). For x = [x1, x2] (the halves
+    `RotaryEmbedding.rotate` pairs) this is x * [cos, cos] + [x2, x1] * [-sin, sin]."""
+    halves = x.unflatten(-1, (2, -1))
+    swapped = halves.flip(-2)
+    halves.mul_(cos).addcmul_(swapped, sin)
 
 
 class CraftBelief(BeliefModel):
@@ -268,61 +277,192 @@ class CraftBelief(BeliefModel):
 
     def _new_cache(self, batch_size: int, kv_dtype: torch.dtype | None) -> CraftCache:
         cfg = self.config
-        shape = (batch_size, cfg.n_heads, min(CACHE_CHUNK, cfg.max_context_len),
-                 cfg.d_model // cfg.n_heads)
+        H, hd = cfg.n_heads, cfg.d_model // cfg.n_heads
+        C = min(CACHE_CHUNK, cfg.max_context_len)
         weight = self.head.weight
-        names = [f"{stack}{i}.{kv}" for stack in ("state", "reward", "cross")
-                 for i in range(cfg.n_blocks) for kv in ("k", "v")]
-        return CraftCache(
+        buffers = {}
+        for i in range(cfg.n_blocks):
+            buffers[f"self{i}"] = weight.new_zeros((2, batch_size, 2, H, C, hd), dtype=kv_dtype)
+        for i in range(cfg.n_blocks):
+            buffers[f"cross{i}"] = weight.new_zeros((2, batch_size, H, C, hd), dtype=kv_dtype)
+        cache = CraftCache(
             lengths=torch.zeros(batch_size, dtype=torch.long, device=weight.device),
-            buffers={n: weight.new_zeros(shape, dtype=kv_dtype) for n in names},
+            buffers=buffers,
+            inputs=weight.new_zeros(2, batch_size, max(cfg.state_dim, 2)),
         )
+        self._make_views(cache)
+        # a new context is the moment to take up parameters replaced since the last packing
+        self.__dict__.pop("_packed", None)
+        return cache
 
-    def _grow(self, cache: CraftCache, needed: int) -> None:
+    @staticmethod
+    def _make_views(cache: CraftCache) -> None:
+        for name, buf in cache.buffers.items():
+            if name.startswith("self"):
+                _, B, _, H, C, hd = buf.shape
+                cache.views[name] = (buf[:, :, 0].view(2 * B, H, C, hd),
+                                     buf[:, :, 1].view(2 * B, H, C, hd))
+            else:
+                cache.views[name] = (buf[0], buf[1])
+
+    def reserve(self, cache: CraftCache, tokens: int) -> None:
+        """Make room for `tokens` per row at once (at most max_context_len), so that no later
+        step below that grows the buffers: e.g. a whole meta-episode before a rollout."""
+        self._grow(cache, min(tokens, self.config.max_context_len), exact=True)
+
+    def _grow(self, cache: CraftCache, needed: int, exact: bool = False) -> None:
         old = cache.capacity
         if needed <= old:
             return
-        new = min(max(needed, 2 * old), self.config.max_context_len)
+        new = needed if exact else min(max(needed, 2 * old), self.config.max_context_len)
         for name, buf in cache.buffers.items():
-            grown = buf.new_zeros(buf.shape[0], buf.shape[1], new, buf.shape[3])
-            grown[:, :, :old] = buf
+            grown = buf.new_zeros(*buf.shape[:-2], new, buf.shape[-1])
+            grown[..., :old, :] = buf
             cache.buffers[name] = grown
+        self._make_views(cache)
 
-    def _slots(self, cache: CraftCache, n_max: int, aligned: bool) -> StepSlots:
-        pos = cache.lengths[:, None]  # (B, 1): this token's position in each row's context
-        if aligned:
-            angle = slice(n_max, n_max + 1)
-            return StepSlots(pos, n_max, True, self.rope.cos[None, None, angle],
-                             self.rope.sin[None, None, angle], None, None)
-        cos, sin = self.rope.angles(pos)
-        slots = torch.arange(n_max + 1, device=pos.device)[None]  # (1, n_max + 1)
-        cross = slots[:, :n_max] < pos  # (B, n_max)
-        # rows at position 0 have nothing to attend to; let them see slot 0 to stay finite,
-        # the caller replaces their output by the prior
-        cross[:, 0] |= pos[:, 0] == 0
-        return StepSlots(pos, n_max, False, cos, sin, (slots <= pos)[:, None, None],
-                         cross[:, None, None])
+    def _step_weights(self) -> _StepWeights:
+        """The packed weights, repacked if a parameter changed since they were packed."""
+        packed = self.__dict__.get("_packed")
+        if packed is not None:
+            src = packed.sources
+            if packed.key == (src[0].data_ptr(), sum(map(_VERSION, src))):
+                return packed
+        modules = [self.head, self.state_embed, self.reward_embed, self.state_blocks,
+                   self.reward_blocks, self.cross_blocks, self.ln_state, self.ln_reward,
+                   self.ln_belief]
+        sources = [p for m in modules for p in m.parameters()]
+        with torch.no_grad():
+            packed = self._pack(sources)
+        self.__dict__["_packed"] = packed  # not a submodule or buffer: derived, never saved
+        return packed
+
+    def _pack(self, sources: list[Tensor]) -> _StepWeights:
+        cfg = self.config
+        qkv, proj, ffn = [], [], []
+        for blocks in zip(self.state_blocks, self.reward_blocks, strict=True):
+            qkv_pairs = []
+            for blk in blocks:
+                a = blk.attn
+                w = torch.cat([a.query.weight, a.key.weight, a.value.weight])  # (3d, d)
+                qkv_pairs.append(((w * blk.ln_1.weight).t().contiguous(), w @ blk.ln_1.bias))
+            qkv.append(_stack(qkv_pairs))
+            proj.append(_stack([_folded(blk.attn.proj) for blk in blocks]))
+            ffn.append(_stack([_folded(blk.ffn.net[0], blk.ln_2) for blk in blocks])
+                       + _stack([_folded(blk.ffn.net[2]) for blk in blocks]))
+        width, hidden = max(cfg.state_dim, 2), max(cfg.state_embed_dim, cfg.reward_embed_dim)
+        first = [_folded(seq[0]) for seq in (self.state_embed, self.reward_embed)]
+        second = [_folded(seq[2]) for seq in (self.state_embed, self.reward_embed)]
+        embed = (torch.stack([_padded(w, width, hidden) for w, _ in first]),
+                 torch.stack([_padded(b[None], 1, hidden) for _, b in first]),
+                 torch.stack([_padded(w, hidden, cfg.d_model) for w, _ in second]),
+                 torch.stack([b[None] for _, b in second]))
+        final = (torch.stack([self.ln_state.weight, self.ln_reward.weight])[:, None],
+                 torch.stack([self.ln_state.bias, self.ln_reward.bias])[:, None])
+        c0 = self.cross_blocks[0]
+        zero = c0.attn.key.weight.new_zeros(cfg.d_model)
+        cross_qkv = _stack([_folded(c0.attn.query, c0.ln_1),
+                            (c0.attn.key.weight.t(), zero), (c0.attn.value.weight.t(), zero)])
+        cos, sin = self.rope.cos, self.rope.sin  # (P, head_dim / 2)
+        return _StepWeights(
+            sources=sources, key=(sources[0].data_ptr(), sum(map(_VERSION, sources))),
+            embed=embed, qkv=qkv, proj=proj, ffn=ffn, final=final, cross_qkv=cross_qkv,
+            cross_kv=[torch.stack([blk.attn.key.weight.t(), blk.attn.value.weight.t()])
+                      for blk in self.cross_blocks],
+            cross_q=[_folded(blk.attn.query, blk.ln_1) for blk in self.cross_blocks],
+            cross_proj=[_folded(blk.attn.proj) for blk in self.cross_blocks],
+            cross_ffn=[_folded(blk.ffn.net[0], blk.ln_2) + _folded(blk.ffn.net[2])
+                       for blk in self.cross_blocks],
+            head=_folded(self.head, self.ln_belief),
+            cos=torch.stack([cos, cos], 1)[:, None], sin=torch.stack([-sin, sin], 1)[:, None],
+        )
 
     def _step(self, cache: CraftCache, state: Tensor, reward_token: Tensor,
               prev_action: Tensor | None, n_max: int, aligned: bool) -> Tensor:
+        # The eval-mode network (no dropout) in few operations on packed weights
+        # (`_StepWeights`): the state and reward streams go through their self-attention
+        # stacks together (one SDPA over both streams' caches), then the cross-attention.
+        # Aligned rows (all at position n_max: a rollout) write by slice and attend without
+        # masks; rows at different positions (after a per-row `clear`) by index, with masks.
         self._grow(cache, n_max + 1)
-        buf = cache.buffers
-        slots = self._slots(cache, n_max, aligned)
-        x = self.drop(self.state_embed(state))[:, None]  # (B, 1, d)
-        for i, block in enumerate(self.state_blocks):
-            x = block.step(x, buf[f"state{i}.k"], buf[f"state{i}.v"], slots)
-        u_s = self.ln_state(x)
-        # the query s_t meets keys s_0..s_{t-1} and values u^r_0..u^r_{t-1}: h_{t-1}
-        h = u_s
-        for i, block in enumerate(self.cross_blocks):
-            h = block.step(h, buf[f"cross{i}.k"], buf[f"cross{i}.v"], slots)
-        stats = self.head(self.ln_belief(h))[:, 0]  # (B, 2L)
-        # only after the query may s_t become a key and rho_t a value (they serve h_t onwards)
-        r = self.drop(self.reward_embed(reward_token))[:, None]  # (B, 1, d)
-        for i, block in enumerate(self.reward_blocks):
-            r = block.step(r, buf[f"reward{i}.k"], buf[f"reward{i}.v"], slots)
-        u_r = self.ln_reward(r)
-        for i, block in enumerate(self.cross_blocks):
-            block.cache_key(u_s, buf[f"cross{i}.k"], slots)
-            block.cache_value(u_r, buf[f"cross{i}.v"], slots)
-        return stats
+        P = self._step_weights()
+        cfg = self.config
+        B, d, H = state.shape[0], cfg.d_model, cfg.n_heads
+        hd, eps = d // H, self.ln_state.eps
+        end = n_max + 1
+        pos = cache.lengths
+        if aligned:
+            cos = cos_s = P.cos[n_max]  # (1, 2, hd/2): the same for every row and head
+            sin = sin_s = P.sin[n_max]
+            self_mask = cross_mask = None
+        else:
+            cos, sin = P.cos[pos], P.sin[pos]  # (B, 1, 2, hd/2)
+            cos_s, sin_s = cos[:, None], sin[:, None]  # and over the stacked query/key axis
+            rows = torch.arange(B, device=pos.device)
+            slots = torch.arange(end, device=pos.device)
+            self_mask = (slots <= pos[:, None]).repeat(2, 1)[:, None, None]  # (2B, 1, 1, end)
+            cross = slots[:n_max] < pos[:, None]  # (B, n_max)
+            # rows at position 0 have nothing to attend to; let them see slot 0 to stay
+            # finite, the caller replaces their output by the prior
+            cross[:, 0] |= pos == 0
+            cross_mask = cross[:, None, None]
+
+        inputs = cache.inputs  # (2, B, width): state, reward token (zero-padded)
+        inputs[0, :, :state.shape[1]] = state
+        inputs[1, :, :2] = reward_token
+        w1, b1, w2, b2 = P.embed
+        x = torch.baddbmm(b2, torch.baddbmm(b1, inputs, w1).relu_(), w2)  # (2, B, d)
+        for i in range(cfg.n_blocks):
+            name = f"self{i}"
+            buf, (keys, values) = cache.buffers[name], cache.views[name]
+            y = torch.baddbmm(P.qkv[i][1], F.layer_norm(x, (d,), eps=eps), P.qkv[i][0])
+            _rotate_(y[..., :2 * d].view(2, B, 2, H, hd), cos_s, sin_s)  # queries and keys
+            kv = y[..., d:].view(2, B, 2, H, hd)
+            if aligned:
+                buf[..., n_max, :] = kv
+            else:
+                buf.permute(1, 4, 0, 2, 3, 5)[rows, pos] = kv.transpose(0, 1).to(buf.dtype)
+            q = y[..., :d].to(buf.dtype).reshape(2 * B, H, 1, hd)
+            a = F.scaled_dot_product_attention(q, keys[:, :, :end], values[:, :, :end],
+                                               attn_mask=self_mask)
+            x = x + torch.baddbmm(P.proj[i][1], a.reshape(2, B, d).to(x.dtype), P.proj[i][0])
+            w1, b1, w2, b2 = P.ffn[i]
+            g = F.gelu(torch.baddbmm(b1, F.layer_norm(x, (d,), eps=eps), w1))
+            x = x + torch.baddbmm(b2, g, w2)
+        u = torch.addcmul(P.final[1], F.layer_norm(x, (d,), eps=eps), P.final[0])  # u^s, u^r
+        # s_t becomes a key and rho_t a value of every cross-attention at slot t; the query
+        # at t reads slots < t only (h_{t-1}), so writing them first changes nothing
+        qkv = torch.baddbmm(P.cross_qkv[1], torch.cat([F.layer_norm(u[:1], (d,), eps=eps), u]),
+                            P.cross_qkv[0])  # (3, B, d): block 0's query, keys, values
+        _rotate_(qkv[:2].view(2, B, H, hd), cos, sin)
+        for i in range(cfg.n_blocks):
+            buf = cache.buffers[f"cross{i}"]
+            kv = qkv[1:] if i == 0 else torch.bmm(u, P.cross_kv[i])
+            kv = kv.view(2, B, H, hd)
+            if i > 0:
+                _rotate_(kv[0], cos, sin)
+            if aligned:
+                buf[..., n_max, :] = kv
+            else:
+                buf.permute(1, 3, 0, 2, 4)[rows, pos] = kv.transpose(0, 1).to(buf.dtype)
+        if n_max == 0:
+            # every row is at its context's first token: the caller uses the prior
+            return state.new_zeros(B, 2 * cfg.latent_dim)
+        h = u[0]
+        for i in range(cfg.n_blocks):
+            buf, (keys, values) = cache.buffers[f"cross{i}"], cache.views[f"cross{i}"]
+            if i == 0:
+                q = qkv[0]
+            else:
+                q = torch.addmm(P.cross_q[i][1], F.layer_norm(h, (d,), eps=eps),
+                                P.cross_q[i][0])
+                _rotate_(q.view(B, H, hd), cos, sin)
+            a = F.scaled_dot_product_attention(
+                q.to(buf.dtype).view(B, H, 1, hd), keys[:, :, :n_max], values[:, :, :n_max],
+                attn_mask=cross_mask)
+            h = h + torch.addmm(P.cross_proj[i][1], a.reshape(B, d).to(h.dtype),
+                                P.cross_proj[i][0])
+            w1, b1, w2, b2 = P.cross_ffn[i]
+            g = F.gelu(torch.addmm(b1, F.layer_norm(h, (d,), eps=eps), w1))
+            h = h + torch.addmm(b2, g, w2)
+        return torch.addmm(P.head[1], F.layer_norm(h, (d,), eps=eps), P.head[0])
