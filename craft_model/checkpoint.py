@@ -1,7 +1,8 @@
 """Build belief models by name, and save / load them as JSON + safetensors (never pickle).
 
 A checkpoint is a directory with
-  config.json        {"format": "craft-belief", "version": 1, "model_type": ..., "config": {...}}
+  config.json        {"format": "craft-belief", "version": 1, "model_type": ..., "config": {...},
+                      "trained_on": {"tasks": {name: [split, ...]}, ...} where known}
   model.safetensors  weights and the normalisation buffers
 
 ``load_belief`` takes a local path or a hub model id (``owner/name``, see ``resolve_model``).
@@ -116,6 +117,8 @@ def save_belief(belief: BeliefModel, directory: str | os.PathLike) -> Path:
     directory.mkdir(parents=True, exist_ok=True)
     meta = {"format": FORMAT, "version": FORMAT_VERSION, "model_type": belief.model_type,
             "config": dataclasses.asdict(belief.config)}
+    if belief.trained_on is not None:
+        meta["trained_on"] = belief.trained_on
     tensors = {k: v.detach().cpu().contiguous() for k, v in belief.state_dict().items()}
     tmp_weights = directory / (WEIGHTS_NAME + ".tmp")
     save_file(tensors, str(tmp_weights), metadata={"format": FORMAT,
@@ -201,7 +204,7 @@ def load_belief(path: str | os.PathLike, expected_type: str | None = None,
     if meta.get("version") != FORMAT_VERSION:
         raise ValueError(f"{directory}: checkpoint format version {meta.get('version')!r}, "
                          f"this code reads version {FORMAT_VERSION}")
-    unexpected = sorted(set(meta) - {"format", "version", "model_type", "config"})
+    unexpected = sorted(set(meta) - {"format", "version", "model_type", "config", "trained_on"})
     if unexpected:
         raise ValueError(f"{directory / CONFIG_NAME}: unexpected keys {unexpected}")
     model_type = meta.get("model_type")
@@ -230,4 +233,18 @@ def load_belief(path: str | os.PathLike, expected_type: str | None = None,
         shown = "; ".join(problems[:10]) + (" ..." if len(problems) > 10 else "")
         raise ValueError(f"{weights_path} does not match its {model_type} config: {shown}")
     belief.load_state_dict(tensors)
+    belief.trained_on = _trained_on(meta.get("trained_on"), directory / CONFIG_NAME)
     return belief.to(device).eval()
+
+
+def _trained_on(record: object, path: Path) -> dict | None:
+    """The checkpoint's record of the tasks it was trained on, checked for shape only."""
+    if record is None:
+        return None
+    tasks = record.get("tasks") if isinstance(record, dict) else None
+    if not isinstance(tasks, dict) or not all(
+            isinstance(k, str) and isinstance(v, list) and all(isinstance(s, str) for s in v)
+            for k, v in tasks.items()):
+        raise ValueError(f"{path}: 'trained_on' must be an object with 'tasks': "
+                         "{task: [split, ...]}")
+    return record

@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 DECODE_MODES = ("next", "all")
+KL_TARGETS = ("prior", "previous")
+REWARD_TARGETS = ("normalized", "raw")
 
 
 def require_positive(name: str, value: int | float) -> None:
@@ -36,6 +38,15 @@ class BeliefConfig:
     # as VariBAD does.
     decode: str = "next"
     decode_samples: int = 16
+    # f_r reads (s_j, b) (the paper) or, with True, (s_j, s_{j+1}, b): MetaWorld's reward is a
+    # function of the state reached, so a belief that holds the goal decodes it exactly
+    reward_decoder_next_state: bool = False
+    # "prior": KL(q_t || N(0, I)) at every output (the paper); "previous": KL(q_t || q_{t-1}),
+    # N(0, I) for the first output (VariBAD's kl_to_gauss_prior=False)
+    kl_to: str = "prior"
+    # "normalized": decode (r - mean) / std (the paper's ELBO as we read it); "raw": decode r,
+    # which weighs the reward term std^2 times more against the KL
+    reward_targets: str = "normalized"
     beta_reward: float = 10.0
     beta_state: float = 200.0
     beta_kl: float = 0.1
@@ -59,6 +70,11 @@ class BeliefConfig:
         if self.decode not in DECODE_MODES:
             raise ValueError(f"decode must be one of {DECODE_MODES}, got {self.decode!r}")
         require_positive("decode_samples", self.decode_samples)
+        if self.kl_to not in KL_TARGETS:
+            raise ValueError(f"kl_to must be one of {KL_TARGETS}, got {self.kl_to!r}")
+        if self.reward_targets not in REWARD_TARGETS:
+            raise ValueError(f"reward_targets must be one of {REWARD_TARGETS}, got "
+                             f"{self.reward_targets!r}")
         for name in ("beta_reward", "beta_state", "beta_kl"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or value < 0:

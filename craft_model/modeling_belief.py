@@ -1,7 +1,7 @@
 """What every belief model shares: token alignment, normalisation, decoders, ELBO, cache API.
 
-Token alignment (NOTES.md section 4), identical for every model
-----------------------------------------------------------------
+Token alignment (``docs/alignment.md`` gives it with a worked table)
+--------------------------------------------------------------------
 A context is one meta-episode: consecutive episodes on one task, concatenated. Frame t of a
 context holds the state s_t and (LeRobot framing) `next.reward` r_{t+1}. The *arrival reward*
 of frame t is rho_t = r_t, the reward received on arriving at s_t; it is 0, with a reset flag,
@@ -11,7 +11,7 @@ reset.
 Output t of a model is the belief for acting at s_t. It sees exactly
 
     states s_0..s_t,  arrival rewards and reset flags rho_0..rho_{t-1}
-    (varibad also: actions a_0..a_{t-1})
+    (varibad also: actions a_0..a_{t-1}, and rho_t, as VariBAD's own token; ``reward_lag``)
 
 and nothing later: rho_t (= r_t) is the target of output t and enters output t + 1. Output 0 of
 a context is the prior N(0, I). Output t >= 1 (CRAFT's h_{t-1}) is trained to decode the
@@ -74,15 +74,25 @@ def mlp(in_dim: int, layers: Sequence[int], out_dim: int) -> nn.Sequential:
 
 
 class RewardDecoder(nn.Module):
-    """f_r(s_j, b) -> r_{j+1}, an MLP on the concatenation (CRAFT and the action-free GRU)."""
+    """f_r(s_j, b) -> r_{j+1}, an MLP on the concatenation (CRAFT and the action-free GRU);
+    f_r(s_j, s_{j+1}, b) with ``reward_decoder_next_state``."""
 
     def __init__(self, config: BeliefConfig):
         super().__init__()
-        self.net = mlp(config.state_dim + config.latent_dim, config.reward_decoder_layers, 1)
+        self.next_state = config.reward_decoder_next_state
+        states = config.state_dim * (2 if self.next_state else 1)
+        self.net = mlp(states + config.latent_dim, config.reward_decoder_layers, 1)
 
     def forward(self, belief: Tensor, state: Tensor, next_state: Tensor,
                 action: Tensor | None) -> Tensor:
-        return self.net(torch.cat([state, belief], dim=-1)).squeeze(-1)  # (...)
+        parts = [state, next_state, belief] if self.next_state else [state, belief]
+        return self.net(torch.cat(parts, dim=-1)).squeeze(-1)  # (...)
+
+
+def gaussian_kl(mu: Tensor, logvar: Tensor, mu_p: Tensor, logvar_p: Tensor) -> Tensor:
+    """KL(N(mu, exp(logvar)) || N(mu_p, exp(logvar_p))), summed over the last dimension."""
+    return 0.5 * (logvar_p - logvar + (logvar.exp() + (mu - mu_p).pow(2)) / logvar_p.exp()
+                  - 1.0).sum(-1)
 
 
 class StateDecoder(nn.Module):
@@ -123,6 +133,9 @@ class BeliefModel(nn.Module):
 
     config_class: type[BeliefConfig] = BeliefConfig
     uses_actions = False  # whether the encoder conditions on actions
+    # output t has seen the arrival rewards rho_0..rho_{t - reward_lag}: 1 for CRAFT and the
+    # GRU (rho_t is output t's target), 0 for VariBAD (its token at s_t carries r_t)
+    reward_lag = 1
     reward_decoder_class: type[nn.Module] = RewardDecoder
     state_decoder_class: type[nn.Module] = StateDecoder
 
@@ -134,6 +147,9 @@ class BeliefModel(nn.Module):
                 f"got {type(config).__name__}"
             )
         self.config = config
+        # the tasks (and their benchmark splits) it was trained on, saved with the checkpoint:
+        # {"tasks": {name: [split, ...]}, "datasets": [...]}; None: not known
+        self.trained_on: dict | None = None
         self.register_buffer("state_mean", torch.zeros(config.state_dim))
         self.register_buffer("state_std", torch.ones(config.state_dim))
         self.register_buffer("reward_mean", torch.zeros(()))
@@ -182,6 +198,12 @@ class BeliefModel(nn.Module):
 
     def _norm_rewards(self, rewards: Tensor) -> Tensor:
         return (rewards - self.reward_mean) / self.reward_std
+
+    def reward_target(self, rewards: Tensor) -> Tensor:
+        """What the reward decoder is trained to output for raw rewards (``reward_targets``)."""
+        if self.config.reward_targets == "raw":
+            return rewards
+        return self._norm_rewards(rewards)
 
     # ---------------------------------------------------------------- subclass interface
 
@@ -384,8 +406,9 @@ class BeliefModel(nn.Module):
         resets[t]; with decode="all" also `decode_samples` random such transitions of its row.
 
         Returns loss = beta_reward * reward_mse + beta_state * state_mse + beta_kl * kl, with
-        MSEs on normalised targets (state MSE averaged over dimensions) and kl = KL(q || N(0,I))
-        summed over latent dims, all averaged over their valid terms.
+        MSEs on normalised targets (raw rewards with ``reward_targets="raw"``; state MSE
+        averaged over dimensions) and kl = KL(q_t || N(0,I)) (``kl_to="previous"``:
+        KL(q_t || q_{t-1})) summed over latent dims, all averaged over their valid terms.
         """
         cfg = self.config
         b = self._read_batch(batch)
@@ -399,7 +422,7 @@ class BeliefModel(nn.Module):
         belief_ok = valid[:, 1:]  # (B, T-1)
         transition_ok = (valid[:, :-1] & valid[:, 1:] & b["target_mask"][:, :-1]
                          & ~resets[:, 1:])  # (B, T-1): transition j = t-1 -> t
-        reward_target = self._norm_rewards(b["next_rewards"].to(s.dtype))[:, :-1]  # r_{j+1}
+        reward_target = self.reward_target(b["next_rewards"].to(s.dtype))[:, :-1]  # r_{j+1}
         actions = b["actions"]
         # transition j: state s_j, successor s_{j+1}, action a_j, reward r_{j+1}
         parts = [s[:, :-1], s[:, 1:], reward_target.unsqueeze(-1)]
@@ -436,7 +459,11 @@ class BeliefModel(nn.Module):
             state_err = ((pred_state - next_state) ** 2).mean(-1)
             out["state_mse"] = (state_err * weights).sum() / denom
             loss = loss + cfg.beta_state * out["state_mse"]
-        kl = 0.5 * (mu.pow(2) + std.pow(2) - 1.0 - logvar).sum(-1)  # (B, T-1)
+        if cfg.kl_to == "previous":  # output t against output t - 1, output 1 against N(0, I)
+            kl = gaussian_kl(mu, logvar, F.pad(mu[:, :-1], (0, 0, 1, 0)),
+                             F.pad(logvar[:, :-1], (0, 0, 1, 0)))  # (B, T-1)
+        else:
+            kl = 0.5 * (mu.pow(2) + std.pow(2) - 1.0 - logvar).sum(-1)  # (B, T-1)
         out["kl"] = (kl * belief_ok).sum() / belief_ok.sum().clamp(min=1)
         out["loss"] = loss + cfg.beta_kl * out["kl"]
         return out

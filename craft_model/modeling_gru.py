@@ -66,8 +66,9 @@ class GRUBelief(BeliefModel):
 
     def _encode(self, states: Tensor, reward_tokens: Tensor,
                 prev_actions: Tensor | None) -> Tensor:
-        prev_tokens = F.pad(reward_tokens[:, :-1], (0, 0, 1, 0))  # (B, T, 2): rho_{t-1}
-        out, _ = self.gru(self.drop(self._embed(states, prev_tokens, prev_actions)))
+        if self.reward_lag:
+            reward_tokens = F.pad(reward_tokens[:, :-1], (0, 0, 1, 0))  # (B, T, 2): rho_{t-1}
+        out, _ = self.gru(self.drop(self._embed(states, reward_tokens, prev_actions)))
         return self.head(out[:, 1:])  # (B, T-1, 2L)
 
     def _new_cache(self, batch_size: int, kv_dtype: torch.dtype | None) -> GRUCache:
@@ -80,7 +81,8 @@ class GRUBelief(BeliefModel):
 
     def _step(self, cache: GRUCache, state: Tensor, reward_token: Tensor,
               prev_action: Tensor | None, n_max: int, aligned: bool) -> Tensor:
-        x = self.drop(self._embed(state, cache.last_reward_token, prev_action))[:, None]
+        paired = cache.last_reward_token if self.reward_lag else reward_token
+        x = self.drop(self._embed(state, paired, prev_action))[:, None]
         out, cache.hidden = self.gru(x, cache.hidden)  # (B, 1, H)
         cache.last_reward_token = reward_token.to(cache.last_reward_token.dtype)
         return self.head(out[:, 0])

@@ -2,13 +2,15 @@
 
 As in VariBAD's `RNNEncoder`, each input has its own linear+ReLU embedding and the GRU reads
 their concatenation; its reward decoder sees (b, s_{j+1}, a_j, s_j) and its state decoder
-(b, s_j, a_j), each with its own embeddings. Alignment as for the action-free GRU: token
-x_t = (a_{t-1}, s_t, rho_{t-1}, reset_{t-1}), so output t has seen s_0..s_t, a_0..a_{t-1} and
-rho_0..rho_{t-1}. The reward is lagged by one frame relative to VariBAD's own token
-(a_{t-1}, r_t, s_t) so that every model's output t sees the same rewards; the reset flag is
-added for the same reason. At an episode's first frame a_{t-1} is the previous episode's last
-action (zero at a context's first frame): zeroing it there would reveal reset_t at output t,
-one frame before the other models learn it.
+(b, s_j, a_j), each with its own embeddings. Its token is VariBAD's own, x_t = (a_{t-1}, s_t,
+r_t, reset_t): output t has seen s_0..s_t, a_0..a_{t-1} and rho_0..rho_t, one reward more than
+CRAFT's and the GRU's output t (``reward_lag = 0``), as in the original, where the belief at
+s_t includes the reward of arriving there. The reset flag is ours (VariBAD's BAMDP tokens do
+not mark episode starts; here a reset's reward token is 0, so the flag says it is no reward).
+At an episode's first frame a_{t-1} is the previous episode's last action (zero at a context's
+first frame), as the meta-episode continues. The defaults are SDVT's ML-10 VariBAD objective:
+KL to the previous posterior (``kl_to_gauss_prior=False``) and decoding of past and future
+rewards (``decode_only_past=False``), see ``VariBADConfig``.
 """
 
 from __future__ import annotations
@@ -55,6 +57,7 @@ class VariBADBelief(GRUBelief):
 
     config_class = VariBADConfig
     uses_actions = True
+    reward_lag = 0
     reward_decoder_class = VariBADRewardDecoder
     state_decoder_class = VariBADStateDecoder
 

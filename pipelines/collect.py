@@ -78,7 +78,7 @@ IDENTITY_DEFAULTS = {"relabel": 0}
 class CollectConfig:
     out: Path
     benchmark: str = "ML10"  # ML10, ML45, MT50, a task name (ML1) or several, comma-separated
-    split: str = "all"  # train, test or all
+    split: str = "train"  # train (test tasks stay out of pretraining), test or all
     variations: int = 50  # the first N of each task's 50 parametric variations
     meta_episodes: int = 1  # meta-episodes per variation
     episodes_per_meta: int = 10  # n_H: consecutive episodes on one variation

@@ -25,9 +25,10 @@ contexts longer than p:
   episode have no transition there and are left out. No fitting is involved: the decoder was
   trained, maybe on these very contexts;
 - ``reward_r2_copy``: R^2 of predicting that same target by the last reward the belief has
-  seen (the newest arrival reward before s_p that is not a reset), no fit, over the contexts
-  that have both. Rewards are smooth, so this copy is a strong predictor: ``reward_r2`` is
-  evidence of task inference only where it beats it;
+  seen (the newest arrival reward before s_p that is not a reset; at s_p for VariBAD, whose
+  output p has seen r_p), no fit, over the contexts that have both. Rewards are smooth, so
+  this copy is a strong predictor: ``reward_r2`` is evidence of task inference only where it
+  beats it;
 - ``active_dims``: the latent dimensions whose KL(N(mu_p, std_p) || N(0, 1)), averaged over
   the probed contexts, exceeds 0.05 nats: the dimensions that carry anything.
 
@@ -84,9 +85,9 @@ class Readout:
     kl: np.ndarray  # (C, P, L) KL(N(mu_p, std_p) || N(0, 1)) per latent dimension
     state: np.ndarray  # (C, P, S) s_p, raw
     state_running: np.ndarray  # (C, P, S) mean of s_0..s_p, raw
-    reward_pred: np.ndarray  # (C, P) decoded r_p, normalised
-    reward_target: np.ndarray  # (C, P) r_p, normalised
-    reward_copy: np.ndarray  # (C, P) the last arrival reward output p has seen, normalised
+    reward_pred: np.ndarray  # (C, P) decoded r_p, as the decoder is trained (normalised or raw)
+    reward_target: np.ndarray  # (C, P) r_p, on the same scale
+    reward_copy: np.ndarray  # (C, P) the last arrival reward output p has seen, same scale
 
 
 # ------------------------------------------------------------------ reading beliefs
@@ -136,16 +137,18 @@ def _read_batch(belief: BeliefModel, data: ContextData, contexts: np.ndarray,
     s = belief._norm_states(states)  # the decoders read normalised states, as in the ELBO
     action_prev = None if actions is None else actions[:, p - 1]
     pred = belief.reward_decoder(mu_p, s[:, p - 1], s[:, p], action_prev)  # (B, P)
-    target = belief._norm_rewards(next_rewards[:, p - 1])
+    target = belief.reward_target(next_rewards[:, p - 1])
     return {"mu": mu_p, "running": running, "kl": kl, "reward_pred": pred,
             "reward_target": target}
 
 
-def _last_seen_reward(data: ContextData, frames: np.ndarray) -> np.ndarray:
-    """The newest arrival reward before each frame's state, within its context (NaN if none).
+def _last_seen_reward(data: ContextData, frames: np.ndarray,
+                      lag: int) -> tuple[np.ndarray, np.ndarray]:
+    """The newest arrival reward output p (at frame f = start + p) has seen, and its frame.
 
-    Output p (frame f = start + p) has seen the arrival rewards of frames start..f-1; a reset's
-    is 0 by construction, not a reward, so the copy takes the newest non-reset one.
+    Output p has seen the arrival rewards of frames start..f - lag (``reward_lag``); a reset's
+    is 0 by construction, not a reward, so the copy takes the newest non-reset one. The frame
+    is -1 where there is none; the caller drops frames of another context.
     """
     n = len(data.states)
     has_arrival = ~data.resets.copy()
@@ -153,7 +156,7 @@ def _last_seen_reward(data: ContextData, frames: np.ndarray) -> np.ndarray:
     arrival = np.r_[np.nan, data.next_rewards[:-1]].astype(np.float64)  # rho_f = r of f-1
     source = np.where(has_arrival, np.arange(n), -1)
     newest = np.maximum.accumulate(source)  # (N,) newest frame <= f with an arrival reward
-    before = np.where(frames > 0, newest[np.maximum(frames - 1, 0)], -1)
+    before = np.where(frames - lag >= 0, newest[np.maximum(frames - lag, 0)], -1)
     return np.where(before >= 0, arrival[np.maximum(before, 0)], np.nan), before
 
 
@@ -195,10 +198,10 @@ def read_beliefs(belief: BeliefModel, data: ContextData, positions: Sequence[int
                                  np.cumsum(data.states, 0, dtype=np.float64)])
     out["state_running"] = ((cumulative[frame + 1] - cumulative[data.context_starts[:, None]])
                             / (positions[None, :, None] + 1.0))
-    copy, source = _last_seen_reward(data, frame)
+    copy, source = _last_seen_reward(data, frame, belief.reward_lag)
     copy = np.where(source >= starts, copy, np.nan)  # never a reward of another context
-    reward_mean, reward_std = (float(belief.reward_mean), float(belief.reward_std))
-    out["reward_copy"] = (copy - reward_mean) / reward_std
+    copy = torch.as_tensor(copy, device=belief.reward_mean.device)
+    out["reward_copy"] = belief.reward_target(copy).double().cpu().numpy()
     for key in ("mu", "running", "kl", "state", "state_running"):
         out[key][~present] = np.nan
     for key in ("reward_pred", "reward_target", "reward_copy"):

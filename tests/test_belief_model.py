@@ -65,8 +65,11 @@ def _outputs(belief, states, rho, resets, actions):
 
 @pytest.mark.parametrize("name", MODELS)
 def test_output_t_sees_exactly_states_to_t_and_rewards_before_t(name):
-    """Every model: s_t first affects output t; rho_t, reset_t and a_t first affect t + 1."""
+    """Every model: s_t first affects output t; a_t first affects t + 1; rho_t and reset_t
+    first affect t + 1, or t for VariBAD, whose token at s_t carries r_t (reward_lag 0)."""
     belief = tiny(name)
+    lag = belief.reward_lag
+    assert lag == (0 if name == "varibad" else 1)
     states, next_rewards, resets, actions = context(B=1, T=16, episode=100)
     rho = arrival_rewards(next_rewards, resets)
     base = _outputs(belief, states, rho, resets, actions)
@@ -80,8 +83,8 @@ def test_output_t_sees_exactly_states_to_t_and_rewards_before_t(name):
         a2 = actions.clone()
         a2[0, t] += 1.0
         for label, first, inputs in (("state", t, (s2, rho, resets, actions)),
-                                     ("reward", t + 1, (states, r2, resets, actions)),
-                                     ("reset", t + 1, (states, rho, f2, actions)),
+                                     ("reward", t + lag, (states, r2, resets, actions)),
+                                     ("reset", t + lag, (states, rho, f2, actions)),
                                      ("action", t + 1, (states, rho, resets, a2))):
             out = _outputs(belief, *inputs)
             diff = (out - base).abs().amax(-1)
@@ -322,3 +325,54 @@ def test_cuda_training_runs_on_flash_attention():
         losses["loss"].backward()
     assert torch.isfinite(losses["loss"])
     assert all(p.grad is not None for p in belief.parameters() if p.requires_grad)
+
+
+# ------------------------------------------------------------------ objective options
+
+
+def test_kl_to_previous_posterior_is_the_kl_between_consecutive_outputs():
+    belief = tiny("gru", kl_to="previous").eval()
+    states, next_rewards, resets, _ = context(B=2, T=12)
+    losses = belief.elbo(dict(states=states, next_rewards=next_rewards, resets=resets))
+    mu, std = belief.infer(states, arrival_rewards(next_rewards, resets), resets)  # (B, T, L)
+    var = std.pow(2)
+    # output t against output t - 1; output 0 is the prior, so output 1 pays KL to N(0, I)
+    kl = 0.5 * (var[:, :-1].log() - var[:, 1:].log()
+                + (var[:, 1:] + (mu[:, 1:] - mu[:, :-1]).pow(2)) / var[:, :-1] - 1).sum(-1)
+    assert losses["kl"].item() == pytest.approx(kl.mean().item(), rel=1e-5)
+    prior = tiny("gru").eval().elbo(dict(states=states, next_rewards=next_rewards,
+                                         resets=resets))
+    kl_prior = 0.5 * (mu[:, 1:].pow(2) + var[:, 1:] - 1 - var[:, 1:].log()).sum(-1)
+    assert prior["kl"].item() == pytest.approx(kl_prior.mean().item(), rel=1e-5)
+    assert abs(prior["kl"].item() - losses["kl"].item()) > 1e-4
+
+
+class NextStateReward(torch.nn.Module):
+    """Decodes r_{j+1} as s_{j+1}[0], on whatever scale it is given."""
+
+    def forward(self, belief, state, next_state, action):
+        return next_state[..., 0]
+
+
+@pytest.mark.parametrize("targets", ["normalized", "raw"])
+def test_reward_targets_raw_or_normalised(targets):
+    belief = tiny("gru", reward_targets=targets)
+    belief.set_normalization(reward_mean=2.0, reward_std=4.0)
+    belief.reward_decoder = NextStateReward()
+    states, _, resets, _ = context(B=2, T=12)
+    next_rewards = torch.roll(states[..., 0], -1, dims=1)  # r_{t+1} = s_{t+1}[0], raw
+    losses = belief.elbo(dict(states=states, next_rewards=next_rewards, resets=resets))
+    # the decoder sees normalised states (identity statistics here), so it outputs raw rewards
+    assert (losses["reward_mse"].item() < 1e-10) == (targets == "raw")
+    r = torch.tensor([6.0])
+    assert belief.reward_target(r).item() == (6.0 if targets == "raw" else 1.0)
+
+
+def test_reward_decoder_reads_the_next_state_only_when_asked():
+    states, _, _, _ = context(B=1, T=3)
+    b = torch.zeros(1, 5)
+    for flag in (False, True):
+        decoder = tiny("craft", reward_decoder_next_state=flag).reward_decoder
+        out = decoder(b, states[:, 0], states[:, 1], None)
+        other = decoder(b, states[:, 0], states[:, 2], None)
+        assert (out != other).any() == flag
