@@ -49,6 +49,10 @@ EnvBackend = Annotated[str, typer.Option(
     help="Environment workers: local processes, or ray actors (the learner stays here).")]
 CONFIG_HELP = ("TOML file of these options (its [{0}] table, as in configs/paper_ml10.toml); "
                "flags given override it.")
+# pretrain, finetune, evaluate: the optional extra "tracking"
+UseWandb = Annotated[bool, typer.Option(
+    "--wandb", help="Also log to Weights & Biases what TensorBoard gets, config.json as the "
+                    "config (WANDB_PROJECT, WANDB_MODE=offline, ...; needs the extra tracking).")]
 
 
 def given_options(ctx: typer.Context, config_file: Path | None, values: dict,
@@ -205,6 +209,7 @@ def pretrain(
     checkpoint_every: Annotated[int, typer.Option(help="Steps between checkpoints.")] = 500,
     model: Annotated[list[str] | None, typer.Option(
         help="Belief config override KEY=VALUE (repeatable), e.g. d_model=128.")] = None,
+    wandb: UseWandb = False,
     config: Annotated[Path | None, typer.Option(help=CONFIG_HELP.format("pretrain"))] = None,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
@@ -220,6 +225,7 @@ def pretrain(
         log_every=log_every, checkpoint_every=checkpoint_every,
         model=parse_overrides(model or []))
     values["relabel"] = relabel
+    values["wandb"] = wandb
     given = given_options(ctx, config, values)
     file_config = config
     config = run_or_fail(lambda: merge_options("pretrain", PretrainConfig, given, file_config,
@@ -300,6 +306,7 @@ def finetune(
         help="Online ELBO setting KEY=VALUE (repeatable), e.g. updates=5.")] = None,
     model: Annotated[list[str] | None, typer.Option(
         help="Belief config override KEY=VALUE for a scratch belief (repeatable).")] = None,
+    wandb: UseWandb = False,
     config: Annotated[Path | None, typer.Option(help=CONFIG_HELP.format("finetune"))] = None,
     resume: Annotated[bool, typer.Option(help="Continue from the last checkpoint.")] = False,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
@@ -321,6 +328,7 @@ def finetune(
                   ppo=parse_overrides(ppo or [], "--ppo"),
                   elbo=parse_overrides(elbo or [], "--elbo"),
                   model=parse_overrides(model or [], "--model"), resume=resume)
+    values["wandb"] = wandb
     given = given_options(ctx, config, values)
     settings = run_or_fail(lambda: config_from(given, config))
     settings.show_progress = not quiet
@@ -417,6 +425,7 @@ def evaluate(
     belief_kv_dtype: Annotated[str, typer.Option(
         help="bfloat16 or float32: the keys and values the belief step caches (bfloat16 "
              "about halves a CRAFT step's cost on long contexts).")] = "bfloat16",
+    wandb: UseWandb = False,
     config: Annotated[Path | None, typer.Option(help=CONFIG_HELP.format("evaluate"))] = None,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
@@ -435,6 +444,7 @@ def evaluate(
         step_groups=step_groups, backend=backend, ray_address=ray_address, device=device,
         belief_kv_dtype=belief_kv_dtype, official=official,
         official_scale=parse_overrides(official_scale or [], "--official-scale"))
+    values["wandb"] = wandb
     given = given_options(ctx, config, values)
     file_config = config
     config = run_or_fail(lambda: merge_options("evaluate", EvaluateConfig, given, file_config,

@@ -72,6 +72,7 @@ from pipelines.output_lock import locks_output
 from pipelines.pretrain import resolve_device
 from pipelines.progress import FrameProgress
 from pipelines.run_dir import last_checkpoint, write_json
+from pipelines.tracking import log_report, require_wandb
 
 AGENTS = ("policy", "scripted", "random")
 METRICS = ("success", "return", "final_success", "final_return", "final_minus_mean_success",
@@ -134,6 +135,7 @@ class EvaluateConfig:
     belief_kv_dtype: str = "bfloat16"  # the belief step's cache: bfloat16 or float32
     official: bool = False
     official_scale: OfficialScale = field(default_factory=OfficialScale)
+    wandb: bool = False  # also log the report's figures to Weights & Biases
     show_progress: bool = True
     run_config: dict = field(default_factory=dict, repr=False)  # RUN/config.json, read here
 
@@ -189,6 +191,8 @@ class EvaluateConfig:
                              "REPORT_DIR")
         resolve_device(self.device)
         kv_dtype(self.belief_kv_dtype)
+        if self.wandb:
+            require_wandb()
 
     def _check_official(self) -> None:
         names = self.benchmark_names()
@@ -683,6 +687,8 @@ def evaluate(config: EvaluateConfig) -> dict:
             f.write(json.dumps(r.to_json()) + "\n")
     write_json(out / "report.json", report)
     (out / "report.md").write_text(format_report(report))
+    if config.wandb:
+        log_report(out, report)
     return report
 
 

@@ -58,6 +58,7 @@ from pipelines.run_dir import (
     refuse_existing,
     write_json,
 )
+from pipelines.tracking import open_tracker, require_wandb
 
 BELIEFS = (*MODEL_TYPES, "none")
 BELIEF_MODES = ("frozen", "finetune", "scratch")
@@ -120,6 +121,7 @@ class FinetuneConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig)
     elbo: ELBOConfig = field(default_factory=ELBOConfig)
     model: dict = field(default_factory=dict)  # belief config overrides (scratch only)
+    wandb: bool = False  # also log the TensorBoard curves to Weights & Biases
     resume: bool = False
     show_progress: bool = True
 
@@ -169,6 +171,8 @@ class FinetuneConfig:
                              "--belief-mode frozen or --belief none")
         resolve_device(self.device)
         kv_dtype(self.belief_kv_dtype)
+        if self.wandb:
+            require_wandb()
 
     @property
     def frames_per_update(self) -> int:
@@ -751,11 +755,9 @@ def finetune(config: FinetuneConfig) -> Path:
 def _train(config: FinetuneConfig, run: Path, learner: Learner, venv: MetaVectorEnv,
            eval_envs: dict[str, MetaVectorEnv], buffer: MetaEpisodeBuffer | None,
            experience: Experience | None, device: torch.device) -> None:
-    from torch.utils.tensorboard import SummaryWriter
-
     start = learner.update
     log = MetricsLog(run / "metrics.jsonl", resume_step=start if config.resume else None)
-    tb = SummaryWriter(str(run / "tensorboard"), purge_step=start if config.resume else None)
+    tb = open_tracker(run, config.wandb, purge_step=start if config.resume else None)
     belief, agent = learner.belief, learner.agent
     with FrameProgress(config.updates * config.frames_per_update, learner.frames,
                        config.episodes_per_meta * config.num_envs, config.show_progress,

@@ -47,6 +47,7 @@ from pipelines.run_dir import (
     refuse_existing,
     write_json,
 )
+from pipelines.tracking import open_tracker, require_wandb
 
 TRAINER_STATE = "trainer_state.pt"
 # Settings a resumed run must share with the run it continues (steps may grow).
@@ -76,6 +77,7 @@ class PretrainConfig:
     checkpoint_every: int = 500
     val_windows: int = 20  # fixed validation windows scored at each checkpoint
     model: dict = field(default_factory=dict)  # belief config overrides, e.g. {"d_model": 128}
+    wandb: bool = False  # also log the TensorBoard curves to Weights & Biases
     show_progress: bool = True
 
     def __post_init__(self) -> None:
@@ -98,6 +100,8 @@ class PretrainConfig:
         if self.decode not in ("next", "all"):
             raise ValueError(f"--decode must be next or all, got {self.decode!r}")
         resolve_device(self.device)
+        if self.wandb:
+            require_wandb()
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -346,9 +350,7 @@ def _pretrain(config: PretrainConfig, ranks: Ranks, device: torch.device) -> Pat
     log = tb = None
     if ranks.main:
         log = MetricsLog(run / "metrics.jsonl", resume_step=start_step if resumed else None)
-        from torch.utils.tensorboard import SummaryWriter
-
-        tb = SummaryWriter(str(run / "tensorboard"), purge_step=start_step if resumed else None)
+        tb = open_tracker(run, config.wandb, purge_step=start_step if resumed else None)
 
     tokens = 0
     tick = time.perf_counter()
