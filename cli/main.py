@@ -47,6 +47,9 @@ StepGroups = Annotated[int, typer.Option(
          "pays).")]
 EnvBackend = Annotated[str, typer.Option(
     help="Environment workers: local processes, or ray actors (the learner stays here).")]
+AllowSeenTasks = Annotated[bool, typer.Option(
+    help="Score test tasks the belief was trained on (refused otherwise); the report says "
+         "so.")]
 CONFIG_HELP = ("TOML file of these options (its [{0}] table, as in configs/paper_ml10.toml); "
                "flags given override it.")
 # pretrain, finetune, evaluate: the optional extra "tracking"
@@ -77,7 +80,8 @@ def collect(
     benchmark: Annotated[str, typer.Option(
         help="ML10, ML45, MT50, a task name such as reach-v3 (ML1), or task names joined by ','."
     )] = "ML10",
-    split: Annotated[str, typer.Option(help="train, test or all.")] = "all",
+    split: Annotated[str, typer.Option(
+        help="train (default: test tasks stay out of pretraining), test or all.")] = "train",
     variations: Annotated[int, typer.Option(help="First N of the 50 variations per task.")] = 50,
     meta_episodes: Annotated[int, typer.Option(help="Meta-episodes per variation.")] = 1,
     episodes_per_meta: Annotated[int, typer.Option(
@@ -202,9 +206,12 @@ def pretrain(
     state_key: Annotated[str, typer.Option(help="Column holding the state.")] =
         "observation.state",
     reward_key: Annotated[str, typer.Option(help="Column holding the reward.")] = "next.reward",
-    decode: Annotated[str, typer.Option(
-        help="next (the paper's ELBO) or all (also past and future rewards, as VariBAD).")] =
-        "next",
+    decode: Annotated[str | None, typer.Option(
+        help="next (the paper's ELBO) or all (also past and future rewards, as VariBAD); "
+             "default: the model's own (all for varibad, next for the others).")] = None,
+    recipe: Annotated[str, typer.Option(
+        help="goal (the measured recipe whose latent holds the hidden goal, "
+             "docs/belief_recipe.md) or paper (the paper's ELBO).")] = "goal",
     log_every: Annotated[int, typer.Option(help="Steps between metrics lines.")] = 10,
     checkpoint_every: Annotated[int, typer.Option(help="Steps between checkpoints.")] = 500,
     model: Annotated[list[str] | None, typer.Option(
@@ -222,7 +229,7 @@ def pretrain(
         datasets=datasets, out=out, belief=belief, steps=steps, batch_size=batch_size,
         context_len=context_len, lr=lr, device=device, val_fraction=val_fraction, seed=seed,
         resume=resume, state_key=state_key, reward_key=reward_key, decode=decode,
-        log_every=log_every, checkpoint_every=checkpoint_every,
+        recipe=recipe, log_every=log_every, checkpoint_every=checkpoint_every,
         model=parse_overrides(model or []))
     values["relabel"] = relabel
     values["wandb"] = wandb
@@ -294,6 +301,7 @@ def finetune(
         help="Updates between evaluations on train and test tasks (0: none).")] = 0,
     eval_variations: Annotated[int, typer.Option(
         help="Variations of each train and test task per evaluation.")] = 2,
+    allow_seen_tasks: AllowSeenTasks = False,
     checkpoint_every: Annotated[int, typer.Option(help="Updates between checkpoints.")] = 5,
     experience: Annotated[bool, typer.Option(
         "--experience/--no-experience", help="Write RUN/experience/ (LeRobot data).")] = True,
@@ -322,7 +330,7 @@ def finetune(
                   step_groups=step_groups, backend=backend, ray_address=ray_address,
                   seed=seed, device=device, belief_kv_dtype=belief_kv_dtype,
                   eval_every=eval_every,
-                  eval_variations=eval_variations,
+                  eval_variations=eval_variations, allow_seen_tasks=allow_seen_tasks,
                   checkpoint_every=checkpoint_every, experience=experience,
                   normalize_rewards=normalize_rewards,
                   ppo=parse_overrides(ppo or [], "--ppo"),
@@ -416,6 +424,7 @@ def evaluate(
     official_scale: Annotated[list[str] | None, typer.Option(
         help="metalearning_evaluation setting KEY=VALUE (repeatable), e.g. num_evals=2.")] =
         None,
+    allow_seen_tasks: AllowSeenTasks = False,
     num_envs: Annotated[int, typer.Option(help="Meta-episodes played at once.")] = 30,
     workers: Annotated[int, typer.Option(help="Environment processes (0: one per core).")] = 0,
     step_groups: StepGroups = 1,
@@ -442,7 +451,7 @@ def evaluate(
         variations=variations, episodes_per_meta=episodes_per_meta, max_steps=max_steps,
         benchmark_seed=benchmark_seed, seed=seed, num_envs=num_envs, workers=workers,
         step_groups=step_groups, backend=backend, ray_address=ray_address, device=device,
-        belief_kv_dtype=belief_kv_dtype, official=official,
+        belief_kv_dtype=belief_kv_dtype, official=official, allow_seen_tasks=allow_seen_tasks,
         official_scale=parse_overrides(official_scale or [], "--official-scale"))
     values["wandb"] = wandb
     given = given_options(ctx, config, values)

@@ -72,6 +72,7 @@ from pipelines.output_lock import locks_output
 from pipelines.pretrain import resolve_device
 from pipelines.progress import FrameProgress
 from pipelines.run_dir import last_checkpoint, write_json
+from pipelines.seen_tasks import UNKNOWN, check_held_out, checkpoint_record
 from pipelines.tracking import log_report, require_wandb
 
 AGENTS = ("policy", "scripted", "random")
@@ -136,6 +137,7 @@ class EvaluateConfig:
     official: bool = False
     official_scale: OfficialScale = field(default_factory=OfficialScale)
     wandb: bool = False  # also log the report's figures to Weights & Biases
+    allow_seen_tasks: bool = False  # score test tasks the run's belief was trained on
     show_progress: bool = True
     run_config: dict = field(default_factory=dict, repr=False)  # RUN/config.json, read here
 
@@ -660,6 +662,7 @@ def evaluate(config: EvaluateConfig) -> dict:
     device = resolve_device(config.device)
     actor = make_actor(config, device)  # loads the weights: a bad checkpoint fails here
     tasks = load_tasks(config)
+    held_out = check_belief_held_out(config, tasks)
     out = config.out
     pairs = sum(min(config.variations, len(t.variations)) for t in tasks)
     frames = pairs * config.episodes_per_meta * config.max_steps
@@ -680,6 +683,8 @@ def evaluate(config: EvaluateConfig) -> dict:
     report = summarize(results)
     report["config"] = {**config.to_json(), "device": str(device), **checkpoint_info(config)}
     report["timing"] = {"frames": frames, "wall_s": wall, "frames_per_s": frames / wall}
+    if held_out is not None:
+        report["held_out"] = held_out
     if config.official:
         report["official"] = official_evaluation(config, actor)
     with (out / "meta_episodes.jsonl").open("w") as f:
@@ -690,6 +695,18 @@ def evaluate(config: EvaluateConfig) -> dict:
     if config.wandb:
         log_report(out, report)
     return report
+
+
+def check_belief_held_out(config: EvaluateConfig, tasks: list[TaskVariations]) -> dict | None:
+    """Refuse test tasks the run's belief was trained on (``pipelines.seen_tasks``), unless
+    ``--allow-seen-tasks``; None for an agent without a belief."""
+    if config.run is None:
+        return None
+    checkpoint = last_checkpoint(config.run)
+    if not json.loads((checkpoint / POLICY_CONFIG).read_text()).get("belief_dim", 0):
+        return None
+    return check_held_out(checkpoint_record(checkpoint), tasks, config.allow_seen_tasks,
+                          "craft evaluate")
 
 
 def checkpoint_info(config: EvaluateConfig) -> dict:
@@ -773,6 +790,21 @@ def _table(report: dict, metric: str, paper: dict[str, str], digits: int) -> lis
     return lines
 
 
+def held_out_lines(held_out: dict | None) -> list[str]:
+    """What report.md's header says of the tasks the belief was trained on."""
+    if held_out is None:
+        return []
+    if held_out["pretraining_tasks"] == UNKNOWN:
+        return ["Belief: pretraining tasks unknown (its checkpoint has no record of them), so "
+                "whether the test tasks were held out cannot be told.", ""]
+    seen = held_out["seen_test_tasks"]
+    if seen:
+        return [f"**Not held out:** the belief was trained on the test task(s) "
+                f"{', '.join(seen)} (scored with --allow-seen-tasks); their figures are no "
+                "evidence of generalisation.", ""]
+    return ["Belief: no test task scored here was in its training data.", ""]
+
+
 def format_report(report: dict) -> str:
     """report.md: the paper's return and success tables, then the final-episode gains."""
     config = report["config"]
@@ -784,6 +816,7 @@ def format_report(report: dict) -> str:
         f"{config['benchmark_seed']}, seed {config['seed']})"
         + ("; mean action, the belief carried over the meta-episode" if config["agent"] == "policy"
            else "") + ". Cells: mean ± std over the variations.", ""]
+    lines += held_out_lines(report.get("held_out"))
     if config["benchmark"] == "ML10":
         lines += ["The CRAFT column is the paper's figures (its tables *Return comparison* and "
                   "*Success rate comparison* on ML-10), for reference; they were not produced "

@@ -58,6 +58,7 @@ from pipelines.run_dir import (
     refuse_existing,
     write_json,
 )
+from pipelines.seen_tasks import check_held_out, with_online_training
 from pipelines.tracking import open_tracker, require_wandb
 
 BELIEFS = (*MODEL_TYPES, "none")
@@ -122,6 +123,7 @@ class FinetuneConfig:
     elbo: ELBOConfig = field(default_factory=ELBOConfig)
     model: dict = field(default_factory=dict)  # belief config overrides (scratch only)
     wandb: bool = False  # also log the TensorBoard curves to Weights & Biases
+    allow_seen_tasks: bool = False  # --eval-every may score test tasks the belief trained on
     resume: bool = False
     show_progress: bool = True
 
@@ -674,6 +676,22 @@ def evaluation_tasks(config: FinetuneConfig) -> list[TaskVariations]:
     return tasks
 
 
+def record_training(config: FinetuneConfig, belief: BeliefModel | None,
+                    tasks: list[TaskVariations]) -> dict | None:
+    """Add this run's online ELBO tasks to the belief's record, then refuse evaluations of
+    test tasks it was trained on (``pipelines.seen_tasks``); what config.json says of it."""
+    if belief is None:
+        return None
+    if config.belief_mode == "scratch":
+        belief.trained_on = {"tasks": {}, "datasets": []}
+    if config.learns_belief:
+        belief.trained_on = with_online_training(belief.trained_on, tasks)
+    if not config.eval_every:
+        return None
+    return check_held_out(belief.trained_on, evaluation_tasks(config), config.allow_seen_tasks,
+                          "craft finetune --eval-every")
+
+
 def evaluate_agent(config: FinetuneConfig, eval_envs: dict[str, MetaVectorEnv],
                    agent: ActorCritic, belief: BeliefModel | None, device: torch.device) -> dict:
     """``craft evaluate``'s evaluation on :func:`evaluation_tasks`: one meta-episode per
@@ -709,6 +727,7 @@ def finetune(config: FinetuneConfig) -> Path:
     belief = prepare_belief(config, device)
     silence_lerobot_logging()
     tasks = training_tasks(config)
+    held_out = record_training(config, belief, tasks)
     agent = build_agent(belief).to(device)
     learner = Learner(
         agent=agent, optimizer=torch.optim.Adam(agent.parameters(), lr=config.ppo.lr, eps=1e-5),
@@ -737,7 +756,7 @@ def finetune(config: FinetuneConfig) -> Path:
                 "env_workers": config.env_workers,
                 "policy_config": asdict(agent.config),
                 "belief_config": None if belief is None else asdict(belief.config),
-                "tasks": [t.name for t in tasks]})
+                "tasks": [t.name for t in tasks], "held_out": held_out})
         if learner.update >= config.updates:  # resumed a finished run: nothing to do
             return run
         experience = (Experience.open(run, config, learner.experience_meta_episodes)

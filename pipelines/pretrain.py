@@ -33,6 +33,8 @@ from craft_data.contexts import (
     load_contexts,
     sample_windows,
 )
+from craft_data.frames import read_tasks
+from craft_data.hub import resolve_dataset
 from craft_model import MODEL_TYPES, BeliefModel, build_belief, load_belief, save_belief
 from pipelines.distributed import Ranks, weights_digest
 from pipelines.output_lock import locks_output
@@ -47,12 +49,20 @@ from pipelines.run_dir import (
     refuse_existing,
     write_json,
 )
+from pipelines.seen_tasks import pretraining_record
 from pipelines.tracking import open_tracker, require_wandb
 
 TRAINER_STATE = "trainer_state.pt"
 # Settings a resumed run must share with the run it continues (steps may grow).
 RESUME_IDENTITY = ("datasets", "belief", "batch_size", "context_len", "lr", "val_fraction",
-                   "seed", "state_key", "reward_key", "decode", "model")
+                   "seed", "state_key", "reward_key", "decode", "model", "recipe")
+# Named objectives, as belief config overrides applied before --decode and --model. "paper" is
+# the paper's ELBO (each model's own defaults); "goal" is the measured recipe whose latent holds
+# the hidden goal on held-out variations (docs/belief_recipe.md has the sweep behind it).
+RECIPES: dict[str, dict] = {
+    "paper": {},
+    "goal": {"decode": "all", "reward_decoder_next_state": True, "beta_kl": 0.01},
+}
 
 
 @dataclass
@@ -72,12 +82,15 @@ class PretrainConfig:
     resume: bool = False
     state_key: str = DEFAULT_STATE_KEY
     reward_key: str = DEFAULT_REWARD_KEY
-    decode: str = "next"  # next (the paper's ELBO) or all (VariBAD's: past and future rewards)
+    # next (the paper's ELBO) or all (VariBAD's: past and future rewards); None: the model's
+    # own default (varibad decodes all, as VariBAD does; the others next)
+    decode: str | None = None
     log_every: int = 10
     checkpoint_every: int = 500
     val_windows: int = 20  # fixed validation windows scored at each checkpoint
     model: dict = field(default_factory=dict)  # belief config overrides, e.g. {"d_model": 128}
     wandb: bool = False  # also log the TensorBoard curves to Weights & Biases
+    recipe: str = "goal"  # a key of RECIPES: "goal" (the measured recipe) or "paper"
     show_progress: bool = True
 
     def __post_init__(self) -> None:
@@ -97,7 +110,9 @@ class PretrainConfig:
             raise ValueError(f"--lr must be positive, got {self.lr}")
         if not 0 <= self.val_fraction < 1:
             raise ValueError(f"--val-fraction must be in [0, 1), got {self.val_fraction}")
-        if self.decode not in ("next", "all"):
+        if self.recipe not in RECIPES:
+            raise ValueError(f"unknown --recipe {self.recipe!r}; valid: {', '.join(RECIPES)}")
+        if self.decode not in (None, "next", "all"):
             raise ValueError(f"--decode must be next or all, got {self.decode!r}")
         resolve_device(self.device)
         if self.wandb:
@@ -178,11 +193,18 @@ def prepare_data(config: PretrainConfig) -> PretrainData:
     return PretrainData(data, train, val, Normalization.of(data, train), context_len, views)
 
 
+def training_record(datasets: list[str]) -> dict:
+    """What the belief is trained on, for the held-out checks of finetune and evaluate."""
+    tasks_of = {d: set(read_tasks(resolve_dataset(d)).values()) for d in datasets}
+    return pretraining_record(datasets, tasks_of)
+
+
 # -- model ---------------------------------------------------------------------------------------
 
 def build_model(config: PretrainConfig, prepared: PretrainData) -> BeliefModel:
     data, norm = prepared.data, prepared.norm
-    overrides = {"decode": config.decode, **config.model}
+    overrides = {**RECIPES[config.recipe],
+                 **({} if config.decode is None else {"decode": config.decode}), **config.model}
     belief = build_belief(config.belief, state_dim=data.state_dim,
                           action_dim=data.action_dim or 0, state_mean=norm.state_mean,
                           state_std=norm.state_std, reward_mean=norm.reward_mean,
@@ -329,6 +351,7 @@ def _pretrain(config: PretrainConfig, ranks: Ranks, device: torch.device) -> Pat
         start_step = int(state["step"])
     else:
         belief = build_model(config, prepared).to(device)
+        belief.trained_on = training_record(config.datasets)
         optimizer = torch.optim.Adam(belief.parameters(), lr=config.lr)
         start_step = 0
         if ranks.distributed:  # each rank its own ELBO noise from here on
@@ -344,6 +367,7 @@ def _pretrain(config: PretrainConfig, ranks: Ranks, device: torch.device) -> Pat
                      else len(prepared.train_views[1]),
                      "context_len": prepared.context_len,
                      "tasks": sorted(set(prepared.data.context_tasks))},
+            "trained_on": belief.trained_on,
             "device": str(device), "world_size": ranks.world_size,
         })
     objective = ranks.wrap(ElboObjective(belief), device) if ranks.distributed else None

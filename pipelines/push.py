@@ -252,6 +252,8 @@ def model_card(repo_id: str, meta: dict, uses_actions: bool, source: ModelSource
         "",
         *_training_lines(source),
         "",
+        *_trained_on_lines(meta.get("trained_on")),
+        "",
         "## Evaluation",
         "",
         *_evaluation_lines(source),
@@ -329,6 +331,17 @@ def _training_lines(source: ModelSource) -> list[str]:
         return [f"No run configuration was found beside this checkpoint (`{step}`): the data "
                 "it was trained on is not recorded."]
     return ["| | |", "|---|---|", *(f"| {k} | {v} |" for k, v in rows)]
+
+
+def _trained_on_lines(record: dict | None) -> list[str]:
+    """The tasks and splits the belief was trained on, as its config.json records them."""
+    if not record:
+        return ["Pretraining tasks unknown: this checkpoint has no `trained_on` record, so "
+                "`craft evaluate` cannot tell which test tasks it has seen."]
+    rows = [f"| {task} | {', '.join(splits)} |" for task, splits in record["tasks"].items()]
+    return ["Trained on these tasks (`trained_on` in `config.json`; `craft evaluate` refuses to "
+            "score a test task listed here with the split `test` or `unknown`):", "",
+            "| task | splits |", "|---|---|", *rows]
 
 
 def _evaluation_lines(source: ModelSource) -> list[str]:

@@ -67,6 +67,10 @@ def test_folder_and_card_of_a_pretraining_run(pretrain_run, reach4, monkeypatch)
         assert "`craft pretrain`, checkpoint `step-0000004`" in card
         assert f"| frames | {config['data']['frames']:,} |" in card
         assert "`reach4` (local)" in card and "reach-v3" in card
+        # the tasks it was trained on travel in config.json, and the card says them
+        meta = json.loads((folder / "config.json").read_text())
+        assert meta["trained_on"]["tasks"] == {"reach-v3": ["train"]}
+        assert "| reach-v3 | train |" in card
         assert f"| loss | {evaluation['validation']['loss']:.4g} |" in card
         probe = evaluation["probe"]  # two held-out variations: the probes could be scored
         assert probe is not None

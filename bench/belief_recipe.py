@@ -1,0 +1,180 @@
+"""The belief recipe sweep: pretrain one belief per setting, probe it on held-out data, print
+the bars' figures side by side.
+
+Every setting pretrains on the same training collections (ML1 training variations) and is
+probed on collections of the ML1 *test* variations, which no pretraining saw:
+
+- ``noise1``: scripted, action noise 1.0, several tasks: goal R^2 of [s_p, mu_p] at p = H (the
+  first frame of episode 2, the initial state again), the mean of the tasks' own figures;
+- ``random``: random-policy meta-episodes (reach-v3): the same figure, where only the rewards
+  tell the goal;
+- ``noise0``: scripted, noise 0: ``reward_r2 - reward_r2_copy`` at every probed position inside
+  an episode (its minimum), i.e. whether the decoder beats copying the last reward;
+- ``active_dims`` on ``noise1`` at p = H.
+
+The collections are made by ``craft collect`` (the commands are in ``docs/belief_recipe.md``).
+Each setting writes its run to ``OUT/NAME`` and its probes to ``OUT/NAME/probe-*.json``; a
+setting whose probes exist is read back, not rerun, so the sweep resumes.
+
+    python bench/belief_recipe.py --train runs/sweep/train-scripted runs/sweep/train-random \\
+      --noise1 runs/sweep/test-noise1 --random runs/sweep/test-random \\
+      --noise0 runs/sweep/test-noise0 --out runs/sweep/recipe --horizon 150 --steps 1500 \\
+      --settings paper,all-next-kl01 --parallel 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+# name -> (belief, pretrain flags). "paper" is the paper's ELBO as `craft pretrain --recipe
+# paper` trains it; the others change one lever at a time or combine the ones that helped.
+SETTINGS: dict[str, tuple[str, list[str]]] = {
+    "paper": ("craft", ["--recipe", "paper"]),
+    "decode-all": ("craft", ["--recipe", "paper", "--decode", "all"]),
+    "all-kl001": ("craft", ["--recipe", "paper", "--decode", "all",
+                            "--model", "beta_kl=0.01"]),
+    "all-next": ("craft", ["--recipe", "paper", "--decode", "all",
+                           "--model", "reward_decoder_next_state=true"]),
+    "all-next-kl001": ("craft", ["--recipe", "paper", "--decode", "all", "--model",
+                                 "reward_decoder_next_state=true", "--model", "beta_kl=0.01"]),
+    "all-next-prev": ("craft", ["--recipe", "paper", "--decode", "all", "--model",
+                                "reward_decoder_next_state=true", "--model", "kl_to=previous"]),
+    "all-next-raw": ("craft", ["--recipe", "paper", "--decode", "all", "--model",
+                               "reward_decoder_next_state=true", "--model",
+                               "reward_targets=raw"]),
+    "recipe": ("craft", []),
+    "recipe-relabel": ("craft", ["--relabel"]),
+    "gru-paper": ("gru", ["--recipe", "paper"]),
+    "gru-recipe": ("gru", []),
+    "gru-recipe-relabel": ("gru", ["--relabel"]),
+    "varibad": ("varibad", ["--recipe", "paper"]),
+    "varibad-recipe": ("varibad", []),
+}
+
+
+def probe_positions(horizon: int) -> list[int]:
+    """Inside episode 1, its end, the first frames of episode 2 (p = H, H + 1), inside 2."""
+    H = horizon
+    return sorted({2, 10, H // 3, 2 * H // 3, H - 1, H, H + 1, H + H // 2, 2 * H - 1})
+
+
+def run_setting(name: str, args: argparse.Namespace) -> dict:
+    run = args.out / name
+    belief, flags = SETTINGS[name]
+    craft = [sys.executable, "-m", "cli.main"]
+    env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
+    tick = time.perf_counter()
+    if not (run / "eval.json").exists():
+        subprocess.run([*craft, "pretrain", *map(str, args.train), "--out", str(run),
+                        "--belief", belief, "--steps", str(args.steps), "--batch-size",
+                        str(args.batch_size), "--seed", str(args.seed), "--checkpoint-every",
+                        str(args.steps), "--device", "cpu", "--quiet", "--resume", *flags],
+                       check=True, env=env)
+    pretrain_s = time.perf_counter() - tick
+    positions = ",".join(map(str, probe_positions(args.horizon)))
+    probes = {}
+    for key in ("noise1", "random", "noise0"):
+        dataset = getattr(args, key)
+        if dataset is None:
+            continue
+        path = run / f"probe-{key}.json"
+        if not path.exists():
+            out = subprocess.run([*craft, "probe", str(run), str(dataset), "--json",
+                                  "--positions", positions], check=True, env=env,
+                                 capture_output=True, text=True).stdout
+            path.write_text(out)
+        probes[key] = json.loads(path.read_text())
+    timing = run / "wall_s.json"
+    if not timing.exists():
+        timing.write_text(json.dumps({"pretrain_s": pretrain_s}))
+    return {"name": name, "belief": belief, "flags": flags, "probes": probes,
+            "wall_s": json.loads(timing.read_text())["pretrain_s"]}
+
+
+def _at(figures: dict | None, p: int):
+    return None if figures is None else figures.get(str(p), figures.get(p))
+
+
+def bar_figures(result: dict, horizon: int) -> dict:
+    """The figures the bars are about, from one setting's probes."""
+    H, out = horizon, {}
+    noise1 = result["probes"].get("noise1")
+    if noise1:
+        joints = [_at(t["goal_r2_joint"], H) for t in noise1["per_task"].values()]
+        joints = [j for j in joints if j is not None]
+        out["noise1_joint_H"] = sum(joints) / len(joints) if joints else None
+        out["noise1_gain_H"] = _at(noise1["goal_gain"], H)
+        out["active_dims_H"] = _at(noise1["active_dims"], H)
+        out["noise1_per_task_joint_H"] = {k: _at(t["goal_r2_joint"], H)
+                                          for k, t in noise1["per_task"].items()}
+    rand = result["probes"].get("random")
+    if rand:
+        out["random_joint_H"] = _at(rand["goal_r2_joint"], H)
+        out["random_state_H"] = _at(rand["goal_r2_state"], H)
+        out["random_active_dims_H"] = _at(rand["active_dims"], H)
+    noise0 = result["probes"].get("noise0")
+    if noise0:
+        gains = []
+        for p in noise0["positions"]:
+            r2, copy = _at(noise0["reward_r2"], p), _at(noise0["reward_r2_copy"], p)
+            if r2 is not None and copy is not None:
+                gains.append(r2 - copy)
+        out["noise0_reward_gain_min"] = min(gains) if gains else None
+        out["noise0_reward_gain_mean"] = sum(gains) / len(gains) if gains else None
+    return out
+
+
+def fmt(value) -> str:
+    return "-" if value is None else (f"{value:d}" if isinstance(value, int) else f"{value:.3f}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--train", type=Path, nargs="+", required=True)
+    parser.add_argument("--noise1", type=Path)
+    parser.add_argument("--random", type=Path)
+    parser.add_argument("--noise0", type=Path)
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--horizon", type=int, required=True, help="H, steps per episode")
+    parser.add_argument("--steps", type=int, default=1500)
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per setting")
+    parser.add_argument("--parallel", type=int, default=1, help="settings run at once")
+    parser.add_argument("--settings", default=",".join(SETTINGS))
+    args = parser.parse_args()
+    names = args.settings.split(",")
+    unknown = sorted(set(names) - set(SETTINGS))
+    if unknown:
+        parser.error(f"unknown settings {unknown}; known: {', '.join(SETTINGS)}")
+    args.out.mkdir(parents=True, exist_ok=True)
+
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(args.parallel) as pool:
+        results = list(pool.map(lambda n: run_setting(n, args), names))
+    columns = ("noise1_joint_H", "random_joint_H", "random_state_H", "noise0_reward_gain_min",
+               "active_dims_H", "noise1_gain_H")
+    header = ["setting", "belief", *columns, "pretrain_s"]
+    rows = [header]
+    summary = {}
+    for result in results:
+        figures = bar_figures(result, args.horizon)
+        summary[result["name"]] = {**figures, "flags": result["flags"],
+                                   "wall_s": result["wall_s"]}
+        rows.append([result["name"], result["belief"], *(fmt(figures.get(c)) for c in columns),
+                     f"{result['wall_s']:.0f}"])
+    widths = [max(len(r[j]) for r in rows) for j in range(len(header))]
+    for r in rows:
+        print("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)))
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
+
+
+if __name__ == "__main__":
+    main()
