@@ -153,9 +153,10 @@ class CraftCache(BeliefCache):
 
     buffers: dict[str, Tensor]
     # (keys, values) views of each buffer as SDPA reads them, (rows, n_heads, capacity,
-    # head_dim), and the step's embedding input (2, B, width): made once, not per step
+    # head_dim), and the step's embedding input (2, B, width) with views of its state and
+    # reward parts: made once, not per step
     views: dict[str, tuple[Tensor, Tensor]] = field(default_factory=dict)
-    inputs: Tensor | None = None
+    inputs: tuple[Tensor, Tensor, Tensor] | None = None
 
     @property
     def capacity(self) -> int:
@@ -192,10 +193,13 @@ class _StepWeights:
     every shape after their embeddings (whose smaller reward side is zero-padded), so they are
     stacked along a first axis of 2 and one batched matmul, norm or SDPA serves both;
     LayerNorm affines are folded into the linears after them; query and key projections sit
-    side by side, so that one in-place rotation serves both; weights are (in, out), the
-    layout the CPU matmul reads fastest. Derived data, rebuilt whenever a parameter changes:
-    `key` holds a storage address and the sum of the parameters' version counters, which
-    every in-place update (an optimiser step, `load_state_dict`) increases."""
+    side by side, so that one in-place rotation serves both, their dimensions ordered within
+    each head so that RoPE's pairs are adjacent (a complex multiply rotates them; dot products
+    of queries and keys, the only use of either, are unchanged by a common permutation);
+    weights are (in, out), the layout the CPU matmul reads fastest. Derived data, rebuilt
+    whenever a parameter changes: `key` holds a storage address and the sum of the
+    parameters' version counters, which every in-place update (an optimiser step,
+    `load_state_dict`) increases."""
 
     sources: list[Tensor]
     key: tuple[int, int]
@@ -212,17 +216,21 @@ class _StepWeights:
     cross_proj: list[tuple[Tensor, Tensor]]
     cross_ffn: list[tuple[Tensor, Tensor, Tensor, Tensor]]
     head: tuple[Tensor, Tensor]  # ln_belief and psi: (d, 2L), (2L,)
-    cos: Tensor  # (max_context_len, 1, 2, head_dim / 2): [cos, cos] and [-sin, sin] of RoPE,
-    sin: Tensor  # see `_rotate_`
+    rot: Tensor  # (max_context_len, head_dim / 2) complex: e^(i position theta_j)
 
 
-def _rotate_(x: Tensor, cos: Tensor, sin: Tensor) -> None:
-    """Rotate x (..., head_dim) in place by RoPE at one position per row, with factors from
-    `_StepWeights.cos` and `.sin` (broadcastable). For x = [x1, x2] (the halves
-    `RotaryEmbedding.rotate` pairs) this is x * [cos, cos] + [x2, x1] * [-sin, sin]."""
-    halves = x.unflatten(-1, (2, -1))
-    swapped = halves.flip(-2)
-    halves.mul_(cos).addcmul_(swapped, sin)
+def _pairs_adjacent(head_dim: int, n_heads: int, device: torch.device) -> Tensor:
+    """Output rows of a query or key projection reordered so that RoPE's pair (j, j + hd/2)
+    of every head sits at (2j, 2j + 1)."""
+    half = torch.arange(head_dim // 2, device=device)
+    within = torch.stack([half, half + head_dim // 2], 1).flatten()  # (hd,)
+    return (torch.arange(n_heads, device=device)[:, None] * head_dim + within).flatten()
+
+
+def _rotate_(x: Tensor, rot: Tensor) -> None:
+    """Rotate x (..., head_dim), its pairs adjacent, in place by RoPE: rot broadcastable to
+    (..., head_dim / 2), from `_StepWeights.rot`."""
+    torch.view_as_complex(x.unflatten(-1, (-1, 2))).mul_(rot)
 
 
 class CraftBelief(BeliefModel):
@@ -288,8 +296,9 @@ class CraftBelief(BeliefModel):
         cache = CraftCache(
             lengths=torch.zeros(batch_size, dtype=torch.long, device=weight.device),
             buffers=buffers,
-            inputs=weight.new_zeros(2, batch_size, max(cfg.state_dim, 2)),
         )
+        inputs = weight.new_zeros(2, batch_size, max(cfg.state_dim, 2))
+        cache.inputs = (inputs, inputs[0, :, :cfg.state_dim], inputs[1, :, :2])
         self._make_views(cache)
         # a new context is the moment to take up parameters replaced since the last packing
         self.__dict__.pop("_packed", None)
@@ -340,11 +349,12 @@ class CraftBelief(BeliefModel):
     def _pack(self, sources: list[Tensor]) -> _StepWeights:
         cfg = self.config
         qkv, proj, ffn = [], [], []
+        pairs = _pairs_adjacent(cfg.d_model // cfg.n_heads, cfg.n_heads, self.head.weight.device)
         for blocks in zip(self.state_blocks, self.reward_blocks, strict=True):
             qkv_pairs = []
             for blk in blocks:
                 a = blk.attn
-                w = torch.cat([a.query.weight, a.key.weight, a.value.weight])  # (3d, d)
+                w = torch.cat([a.query.weight[pairs], a.key.weight[pairs], a.value.weight])
                 qkv_pairs.append(((w * blk.ln_1.weight).t().contiguous(), w @ blk.ln_1.bias))
             qkv.append(_stack(qkv_pairs))
             proj.append(_stack([_folded(blk.attn.proj) for blk in blocks]))
@@ -359,22 +369,23 @@ class CraftBelief(BeliefModel):
                  torch.stack([b[None] for _, b in second]))
         final = (torch.stack([self.ln_state.weight, self.ln_reward.weight])[:, None],
                  torch.stack([self.ln_state.bias, self.ln_reward.bias])[:, None])
+        cross_q = [_folded(blk.attn.query, blk.ln_1) for blk in self.cross_blocks]
+        cross_q = [(w[:, pairs], b[pairs]) for w, b in cross_q]
+        cross_k = [blk.attn.key.weight[pairs].t() for blk in self.cross_blocks]
         c0 = self.cross_blocks[0]
         zero = c0.attn.key.weight.new_zeros(cfg.d_model)
-        cross_qkv = _stack([_folded(c0.attn.query, c0.ln_1),
-                            (c0.attn.key.weight.t(), zero), (c0.attn.value.weight.t(), zero)])
-        cos, sin = self.rope.cos, self.rope.sin  # (P, head_dim / 2)
+        cross_qkv = _stack([cross_q[0], (cross_k[0], zero), (c0.attn.value.weight.t(), zero)])
         return _StepWeights(
             sources=sources, key=(sources[0].data_ptr(), sum(map(_VERSION, sources))),
             embed=embed, qkv=qkv, proj=proj, ffn=ffn, final=final, cross_qkv=cross_qkv,
-            cross_kv=[torch.stack([blk.attn.key.weight.t(), blk.attn.value.weight.t()])
-                      for blk in self.cross_blocks],
-            cross_q=[_folded(blk.attn.query, blk.ln_1) for blk in self.cross_blocks],
+            cross_kv=[torch.stack([k, blk.attn.value.weight.t()])
+                      for k, blk in zip(cross_k, self.cross_blocks, strict=True)],
+            cross_q=[(w.contiguous(), b) for w, b in cross_q],
             cross_proj=[_folded(blk.attn.proj) for blk in self.cross_blocks],
             cross_ffn=[_folded(blk.ffn.net[0], blk.ln_2) + _folded(blk.ffn.net[2])
                        for blk in self.cross_blocks],
             head=_folded(self.head, self.ln_belief),
-            cos=torch.stack([cos, cos], 1)[:, None], sin=torch.stack([-sin, sin], 1)[:, None],
+            rot=torch.complex(self.rope.cos, self.rope.sin),
         )
 
     def _step(self, cache: CraftCache, state: Tensor, reward_token: Tensor,
@@ -392,12 +403,11 @@ class CraftBelief(BeliefModel):
         end = n_max + 1
         pos = cache.lengths
         if aligned:
-            cos = cos_s = P.cos[n_max]  # (1, 2, hd/2): the same for every row and head
-            sin = sin_s = P.sin[n_max]
+            rot = rot_s = P.rot[n_max]  # (hd/2,): the same for every row and head
             self_mask = cross_mask = None
         else:
-            cos, sin = P.cos[pos], P.sin[pos]  # (B, 1, 2, hd/2)
-            cos_s, sin_s = cos[:, None], sin[:, None]  # and over the stacked query/key axis
+            rot = P.rot[pos][:, None]  # (B, 1, hd/2): over heads
+            rot_s = rot[:, None]  # and over the stacked query/key axis
             rows = torch.arange(B, device=pos.device)
             slots = torch.arange(end, device=pos.device)
             self_mask = (slots <= pos[:, None]).repeat(2, 1)[:, None, None]  # (2B, 1, 1, end)
@@ -407,16 +417,16 @@ class CraftBelief(BeliefModel):
             cross[:, 0] |= pos == 0
             cross_mask = cross[:, None, None]
 
-        inputs = cache.inputs  # (2, B, width): state, reward token (zero-padded)
-        inputs[0, :, :state.shape[1]] = state
-        inputs[1, :, :2] = reward_token
+        inputs, state_in, reward_in = cache.inputs  # (2, B, width), zero-padded
+        state_in.copy_(state)
+        reward_in.copy_(reward_token)
         w1, b1, w2, b2 = P.embed
         x = torch.baddbmm(b2, torch.baddbmm(b1, inputs, w1).relu_(), w2)  # (2, B, d)
         for i in range(cfg.n_blocks):
             name = f"self{i}"
             buf, (keys, values) = cache.buffers[name], cache.views[name]
             y = torch.baddbmm(P.qkv[i][1], F.layer_norm(x, (d,), eps=eps), P.qkv[i][0])
-            _rotate_(y[..., :2 * d].view(2, B, 2, H, hd), cos_s, sin_s)  # queries and keys
+            _rotate_(y[..., :2 * d].view(2, B, 2, H, hd), rot_s)  # queries and keys
             kv = y[..., d:].view(2, B, 2, H, hd)
             if aligned:
                 buf[..., n_max, :] = kv
@@ -434,13 +444,13 @@ class CraftBelief(BeliefModel):
         # at t reads slots < t only (h_{t-1}), so writing them first changes nothing
         qkv = torch.baddbmm(P.cross_qkv[1], torch.cat([F.layer_norm(u[:1], (d,), eps=eps), u]),
                             P.cross_qkv[0])  # (3, B, d): block 0's query, keys, values
-        _rotate_(qkv[:2].view(2, B, H, hd), cos, sin)
+        _rotate_(qkv[:2].view(2, B, H, hd), rot)
         for i in range(cfg.n_blocks):
             buf = cache.buffers[f"cross{i}"]
             kv = qkv[1:] if i == 0 else torch.bmm(u, P.cross_kv[i])
             kv = kv.view(2, B, H, hd)
             if i > 0:
-                _rotate_(kv[0], cos, sin)
+                _rotate_(kv[0], rot)
             if aligned:
                 buf[..., n_max, :] = kv
             else:
@@ -456,7 +466,7 @@ class CraftBelief(BeliefModel):
             else:
                 q = torch.addmm(P.cross_q[i][1], F.layer_norm(h, (d,), eps=eps),
                                 P.cross_q[i][0])
-                _rotate_(q.view(B, H, hd), cos, sin)
+                _rotate_(q.view(B, H, hd), rot)
             a = F.scaled_dot_product_attention(
                 q.to(buf.dtype).view(B, H, 1, hd), keys[:, :, :n_max], values[:, :, :n_max],
                 attn_mask=cross_mask)
