@@ -116,10 +116,12 @@ _CACHE = _EnvCache()
 def relabelled_rewards(env, obs: np.ndarray, action: np.ndarray,
                        goals: np.ndarray) -> np.ndarray:
     """What the step that just returned ``obs`` after ``action`` would have earned had the goal
-    been each row of ``goals`` (K, 3): the env's own ``evaluate_state`` (what ``step`` calls)
-    with ``_target_pos``, the attribute through which the goal enters every v3 reward, set to
-    each goal in turn. Whatever the evaluation changes on the env is put back, so the next real
-    step is the one it would have been without relabelling."""
+    been each row of ``goals`` (K, 3): the env's own ``compute_reward`` (whose first value is
+    the reward ``step`` returns, through ``evaluate_state``; the rest of ``evaluate_state`` is
+    its info dict, which costs up to 6 times more) with ``_target_pos``, the attribute through
+    which the goal enters every v3 reward, set to each goal in turn. Whatever the evaluation
+    changes on the env is put back, so the next real step is the one it would have been
+    without relabelling."""
     rewards = np.zeros(len(goals), np.float32)
     if env._did_see_sim_exception:  # the real step then earns 0 without asking the reward
         return rewards
@@ -130,7 +132,7 @@ def relabelled_rewards(env, obs: np.ndarray, action: np.ndarray,
             env._target_pos = goal.copy()
             if not env._partially_observable:  # a fully observable step shows its goal
                 observation[GOAL_SLICE] = goal
-            rewards[j] = env.evaluate_state(observation, action)[0]
+            rewards[j] = env.compute_reward(action, observation)[0]
     finally:
         for name in [n for n in vars(env) if n not in saved]:
             delattr(env, name)

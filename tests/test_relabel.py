@@ -1,0 +1,234 @@
+"""Reward relabelling: craft collect --relabel K and craft pretrain --relabel.
+
+The relabelled reward must be the reward a real rollout on the other variation earns, the real
+frames must not change, no relabel may carry a test (or the frame's own) variation, and
+pretraining must take the relabelled views without letting a held-out goal into training.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from conftest import REPO, invoke_craft, run_craft
+from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+from test_resume import dataset_contents
+
+from craft_data.benchmarks import load_benchmark
+from craft_data.contexts import load_contexts, sample_windows
+from craft_data.frames import data_files, read_columns, read_info
+from craft_data.lerobot_io import RELABEL_COLUMNS
+from pipelines.collect import CollectConfig, collect
+from pipelines.pretrain import PretrainConfig, prepare_data, pretrain
+
+# 3 variations of reach-v3, 2 relabels each: every other variation of the task
+REACH = dict(benchmark="reach-v3", split="train", variations=3, meta_episodes=1,
+             episodes_per_meta=2, max_steps=40, noise=(0.1,), seed=0)
+TINY = {"d_model": 16, "n_heads": 2, "ffn_dim": 32}
+
+
+def read_all(root) -> pa.Table:
+    return pa.concat_tables(pq.read_table(f) for f in data_files(root))
+
+
+@pytest.fixture(scope="module")
+def relabelled(tmp_path_factory):
+    out = tmp_path_factory.mktemp("relabel") / "reach"
+    # a commit after each meta-episode, as the killed collection below makes them
+    collect(CollectConfig(out=out, workers=1, relabel=2, commit_every_frames=80, **REACH),
+            show_progress=False)
+    return out
+
+
+def test_relabelled_reward_is_what_a_real_rollout_on_that_variation_earns(relabelled):
+    """reach-v3's reward reads only the hand and the goal: driving a real env set to variation
+    B with the recorded actions must reproduce the hand's states and earn the relabel's reward."""
+    cols = read_columns(relabelled, ["observation.state", "action", "next.reward",
+                                     "meta_episode_index", *RELABEL_COLUMNS])
+    variations = load_benchmark("reach-v3", "train", 3, 0)[0].variations
+    env = ALL_V3_ENVIRONMENTS["reach-v3"]()
+    frames = np.flatnonzero(cols["meta_episode_index"] == 0)  # variation 0, 2 episodes of 40
+    for j, b in enumerate(cols["variation_index_relabel"][frames[0]]):
+        env.set_task(variations[b])
+        rewards, states = [], []
+        for episode in range(2):
+            obs, _ = env.reset()
+            for t in frames[episode * 40:(episode + 1) * 40]:
+                states.append(obs)
+                obs, reward, *_ = env.step(cols["action"][t])
+                rewards.append(reward)
+            assert np.allclose(env._target_pos, cols["observation.goal_relabel"][frames[0]]
+                               .reshape(2, 3)[j])
+        states = np.array(states, np.float32)
+        # the same hand, gripper and previous hand: the same trajectory, on B's goal
+        for dims in (slice(0, 4), slice(18, 22)):
+            np.testing.assert_allclose(states[:, dims], cols["observation.state"][frames, dims],
+                                       atol=1e-6)
+        np.testing.assert_allclose(cols["next.reward_relabel"][frames, j], rewards, rtol=1e-5,
+                                   atol=1e-5)
+        # and it is another reward: B's goal is elsewhere
+        assert np.abs(cols["next.reward_relabel"][frames, j]
+                      - cols["next.reward"][frames]).max() > 0.1
+
+
+def test_relabelling_leaves_the_real_frames_alone(relabelled, tmp_path):
+    plain = tmp_path / "plain"
+    collect(CollectConfig(out=plain, workers=1, **REACH), show_progress=False)
+    names = pq.read_schema(data_files(plain)[0]).names
+    assert not set(RELABEL_COLUMNS) & set(names)  # --relabel 0: today's columns
+    assert not set(RELABEL_COLUMNS) & set(read_info(plain)["features"])
+    # the same frames, relabels or not: the relabelling never disturbs the real steps
+    assert read_all(relabelled).select(names).equals(read_all(plain))
+    settings = json.loads((relabelled / "meta" / "craft_collection.json").read_text())
+    assert settings["relabel"] == 2 and "--relabel 2" in settings["collect_flags"]
+    info = read_info(relabelled)["features"]
+    assert info["next.reward_relabel"]["shape"] == [2]
+    assert info["observation.goal_relabel"]["shape"] == [2, 3]
+    assert info["variation_index_relabel"]["dtype"] == "int64"
+
+
+def test_relabels_are_other_variations_of_the_task_and_split(tmp_path):
+    """ML1 --split all: the train variations relabel with train variations only (0..2), the
+    test variations (50..52) with test ones only; never the frame's own variation."""
+    out = tmp_path / "all"
+    collect(CollectConfig(out=out, benchmark="reach-v3,push-v3", split="all", variations=3,
+                          meta_episodes=2, episodes_per_meta=1, max_steps=4, relabel=2,
+                          workers=2), show_progress=False)
+    cols = read_columns(out, ["task_index", "variation_index", "meta_episode_index",
+                              "observation.goal", *RELABEL_COLUMNS])
+    relabel = cols["variation_index_relabel"]
+    own = cols["variation_index"].reshape(-1, 1)
+    assert not (relabel == own).any()
+    assert np.all((relabel < 50) == (own < 50))  # a train frame never sees a test goal
+    assert np.all(np.sort(relabel, axis=1)[:, 0] != np.sort(relabel, axis=1)[:, 1])
+    goal_of = {(t, v): g for t, v, g in zip(cols["task_index"], cols["variation_index"],
+                                            cols["observation.goal"], strict=True)}
+    goals = cols["observation.goal_relabel"].reshape(-1, 2, 3)
+    for i in range(len(relabel)):
+        for j in range(2):  # the goal a relabel carries is that variation's own goal
+            assert np.array_equal(goals[i, j], goal_of[(cols["task_index"][i], relabel[i, j])])
+    # a meta-episode keeps its relabels: a context is one task throughout
+    for m in np.unique(cols["meta_episode_index"]):
+        rows = relabel[cols["meta_episode_index"] == m]
+        assert (rows == rows[0]).all()
+    # deterministic from the seed, whatever the worker count
+    again = tmp_path / "again"
+    collect(CollectConfig(out=again, benchmark="reach-v3,push-v3", split="all", variations=3,
+                          meta_episodes=2, episodes_per_meta=1, max_steps=4, relabel=2,
+                          workers=1), show_progress=False)
+    assert read_all(out).equals(read_all(again))
+
+
+def test_too_many_relabels_is_one_line_nothing_written(tmp_path):
+    out = tmp_path / "out"
+    result = invoke_craft("collect", out, "--benchmark", "reach-v3", "--variations", "2",
+                          "--relabel", "2")
+    assert result.exit_code == 2 and "--relabel must be in 0..1" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_a_killed_relabelled_collection_resumes_to_the_uninterrupted_one(relabelled, tmp_path):
+    flags = ["--benchmark", "reach-v3", "--split", "train", "--variations", "3",
+             "--episodes-per-meta", "2", "--max-steps", "40", "--noise", "0.1", "--seed", "0",
+             "--relabel", "2", "--commit-every", "80", "--workers", "1", "--quiet"]
+    out = tmp_path / "ds"
+    proc = subprocess.Popen([sys.executable, "-m", "cli.main", "collect", str(out), *flags],
+                            cwd=REPO, start_new_session=True, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 120
+        # killed past the first meta-episode's commit, before the last
+        while not any((out / ".craft" / "commits").glob("00000[12]/manifest.json")):
+            assert proc.poll() is None, f"finished before the kill: {proc.stderr.read()}"
+            assert time.monotonic() < deadline
+            time.sleep(0.002)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        run_craft("collect", out, *flags, "--resume")
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert not (out / ".craft").exists()
+    assert dataset_contents(out) == dataset_contents(relabelled)
+
+
+def test_views_share_the_states_and_take_the_relabelled_rewards(relabelled):
+    data = load_contexts([relabelled], with_goals=True, with_relabels=True)
+    assert len(data.states) == 240  # stored once, not 1 + K times
+    assert data.relabel_rewards.shape == (240, 2) and data.relabel_goals.shape == (240, 2, 3)
+    cols = read_columns(relabelled, ["next.reward_relabel", "variation_index_relabel"])
+    np.testing.assert_array_equal(data.relabel_rewards, cols["next.reward_relabel"])
+    # the group of a view's goal is the group of that variation's own context
+    for c in range(3):
+        for j in range(2):
+            v = cols["variation_index_relabel"][data.context_starts[c], j]
+            assert data.relabel_groups[c, j] == data.context_groups[v]
+
+    contexts, views = data.views(np.arange(3))
+    assert len(contexts) == 9 and sorted(views) == [0, 0, 0, 1, 1, 1, 2, 2, 2]
+    # one (context, view) pair: its window carries that view's rewards, the context's states
+    for c, view in ((1, 0), (1, 2), (2, 1)):
+        batch = sample_windows(data, np.array([c]), 2, 80, np.random.default_rng(0),
+                               views=np.array([view]))  # whole 80-frame contexts
+        frames = slice(data.context_starts[c], data.context_starts[c] + 80)
+        expected = data.next_rewards if view == 0 else data.relabel_rewards[:, view - 1]
+        np.testing.assert_array_equal(batch.states[0], data.states[frames])
+        np.testing.assert_array_equal(batch.next_rewards[0], expected[frames])
+    # views all 0: the windows of sampling without views, draw for draw
+    a = sample_windows(data, np.arange(3), 5, 30, np.random.default_rng(1))
+    b = sample_windows(data, np.arange(3), 5, 30, np.random.default_rng(1),
+                       views=np.zeros(3, np.int64))
+    assert np.array_equal(a.states, b.states) and np.array_equal(a.next_rewards, b.next_rewards)
+    # select (probes on the held-out contexts) keeps each context's relabels
+    part = data.select(np.array([2]))
+    np.testing.assert_array_equal(part.relabel_rewards, data.relabel_rewards[160:])
+    np.testing.assert_array_equal(part.relabel_groups, data.relabel_groups[[2]])
+
+
+def test_a_held_out_variations_goal_stays_out_of_training(relabelled, tmp_path):
+    config = PretrainConfig(datasets=[str(relabelled)], out=tmp_path / "run", relabel=True,
+                            val_fraction=0.34, seed=0, context_len=40, device="cpu",
+                            show_progress=False)
+    prepared = prepare_data(config)
+    data = prepared.data
+    (val_group,) = np.unique(data.context_groups[prepared.val])
+    contexts, views = prepared.train_views
+    assert set(contexts) == set(prepared.train)  # no view of a held-out context
+    for c, view in zip(contexts, views, strict=True):
+        if view:
+            assert data.relabel_groups[c, view - 1] != val_group
+    # 2 training contexts x (own + 2 relabels), less the 2 views carrying the held-out goal
+    assert len(views) == 4
+    # the statistics are the training contexts' own rewards'
+    frames = data.frame_indices(prepared.train)
+    assert prepared.norm.reward_mean == pytest.approx(float(data.next_rewards[frames].mean()))
+
+
+def test_pretrain_relabel_runs_records_and_refuses(relabelled, tmp_path):
+    def tiny(out, **kw) -> PretrainConfig:
+        return PretrainConfig(datasets=[str(relabelled)], out=out, **{
+            **dict(steps=4, batch_size=2, context_len=40, log_every=2, checkpoint_every=2,
+                   val_fraction=0.34, model=TINY, show_progress=False, device="cpu",
+                   relabel=True), **kw})
+
+    run = pretrain(tiny(tmp_path / "run"))
+    config = json.loads((run / "config.json").read_text())
+    assert config["relabel"] is True and config["data"]["train_views"] == 4
+    with pytest.raises(ValueError, match="relabel True \\(asked False\\)"):
+        pretrain(tiny(run, relabel=False, resume=True, steps=6))
+    plain = tmp_path / "plain"
+    collect(CollectConfig(out=plain, benchmark="reach-v3", split="train", variations=2,
+                          episodes_per_meta=1, max_steps=10, workers=1), show_progress=False)
+    result = invoke_craft("pretrain", plain, "--out", tmp_path / "refused", "--relabel",
+                          "--device", "cpu")
+    assert result.exit_code == 2 and "no relabelled rewards" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.stderr
