@@ -105,3 +105,56 @@ def test_step_rejects_wrong_shapes():
     with pytest.raises(ValueError, match="needs actions"):
         tiny("varibad").step(tiny("varibad").start(2), torch.zeros(2, S), torch.zeros(2),
                              torch.zeros(2, dtype=torch.bool))
+
+
+def test_craft_step_equals_infer_with_two_blocks_per_stack():
+    """Deeper stacks: every self-attention block caches its own keys and values, and cross
+    blocks after the first query with their input instead of the state stream."""
+    torch.manual_seed(0)
+    belief = build_belief("craft", state_dim=S, action_dim=A, reward_decoder_layers=(8,),
+                          n_blocks=2, **tiny_sizes("craft")).eval()
+    states, rho, resets, actions = meta_episode(B=2, T=300, seed=3)
+    clear_at = [120, 301]  # row 0 starts a second context: the rows' positions differ
+    mu_s, std_s = run_steps(belief, belief.start(2), states, rho, resets, actions, clear_at)
+    for row, cut in enumerate(clear_at):
+        for lo, hi in ((0, min(cut, 300)), (cut, 300)):
+            if lo >= hi:
+                continue
+            r, part = slice(row, row + 1), slice(lo, hi)
+            mu, std = belief.infer(states[r, part], rho[r, part], resets[r, part])
+            assert (mu_s[r, part] - mu).abs().max() < 1e-5, (row, lo)
+            assert (std_s[r, part] - std).abs().max() < 1e-5, (row, lo)
+
+
+def test_craft_step_follows_weights_changed_in_place():
+    """The step works on its own packing of the weights; an in-place update (an optimiser
+    step) between steps must reach it, even for a cache started before the update."""
+    belief = tiny("craft")
+    states, rho, resets, actions = meta_episode(B=2, T=50, seed=4)
+    cache = belief.start(2)
+    run_steps(belief, belief.start(2), states, rho, resets, actions)  # packs the old weights
+    with torch.no_grad():
+        for p in belief.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    mu, std = belief.infer(states, rho, resets)
+    mu_s, std_s = run_steps(belief, cache, states, rho, resets, actions)
+    assert (mu_s - mu).abs().max() < 1e-5
+    assert (std_s - std).abs().max() < 1e-5
+
+
+def test_craft_step_writes_its_cache_in_place():
+    """Once reserved, the buffers are never reallocated or copied: every step writes one slot
+    per row into the same storage."""
+    belief = tiny("craft")
+    states, rho, resets, actions = meta_episode(B=2, T=300, seed=5)
+    cache = belief.start(2, kv_dtype=torch.bfloat16)
+    belief.reserve(cache, 300)  # more than the first capacity of 256
+    assert cache.capacity == 300
+    storages = {name: buf.data_ptr() for name, buf in cache.buffers.items()}
+    run_steps(belief, cache, states, rho, resets, actions)
+    assert {name: buf.data_ptr() for name, buf in cache.buffers.items()} == storages
+    # and without a reservation the capacity doubles when full, keeping what was cached
+    grown = belief.start(2)
+    mu_s, _ = run_steps(belief, grown, states, rho, resets, actions)
+    assert grown.capacity == 512
+    assert (mu_s - belief.infer(states, rho, resets)[0]).abs().max() < 1e-5
