@@ -12,6 +12,7 @@ inference keeps keys and values of the three attentions in a per-row cache, see 
 from __future__ import annotations
 
 import operator
+import warnings
 from dataclasses import dataclass, field
 
 import torch
@@ -22,6 +23,7 @@ from craft_model.configuration_craft import CraftConfig
 from craft_model.modeling_belief import BeliefCache, BeliefModel
 
 CACHE_CHUNK = 256  # first cache capacity; it doubles when full
+GRAPH_BUCKET = 512  # on a GPU, steps attend to a multiple of this many slots (one graph each)
 
 
 class RotaryEmbedding(nn.Module):
@@ -157,6 +159,10 @@ class CraftCache(BeliefCache):
     # reward parts: made once, not per step
     views: dict[str, tuple[Tensor, Tensor]] = field(default_factory=dict)
     inputs: tuple[Tensor, Tensor, Tensor] | None = None
+    # on a GPU, the bucketed step's CUDA graphs (bucket -> graph, its output) and what they
+    # were captured for (packed weights, capacity, memory pool)
+    graphs: dict[int, tuple] = field(default_factory=dict)
+    graph_key: tuple | None = None
 
     @property
     def capacity(self) -> int:
@@ -233,10 +239,43 @@ def _rotate_(x: Tensor, rot: Tensor) -> None:
     torch.view_as_complex(x.unflatten(-1, (-1, 2))).mul_(rot)
 
 
+@dataclass
+class _At:
+    """Where a step's token goes: the RoPE factors of its position (`rot` for tensors
+    (B, H, hd), `rot_s` for the stacked streams), how many slots each attention reads and
+    its masks (None: all of them), and how the token is written: at slot `n` of every row
+    (an int), at slots `pos` of rows `rows` (rows at different positions), or at the slot
+    held by the device tensor `pos` of shape (1,) (no host value: a CUDA graph's replay)."""
+
+    rot: Tensor
+    rot_s: Tensor
+    self_len: int
+    cross_len: int
+    self_mask: Tensor | None
+    cross_mask: Tensor | None
+    n: int | None
+    rows: Tensor | None
+    pos: Tensor | None
+
+    def write(self, buf: Tensor, kv: Tensor) -> None:
+        """buf (..., B, ..., capacity, hd), its rows on axis 1 <- kv (..., B, ..., hd)."""
+        if self.n is not None:
+            buf[..., self.n, :] = kv
+        elif self.rows is not None:
+            rows_first = buf.movedim(1, 0).movedim(-2, 1)  # (B, capacity, ...)
+            rows_first[self.rows, self.pos] = kv.movedim(1, 0).to(buf.dtype)
+        else:
+            buf.index_copy_(buf.dim() - 2, self.pos, kv.unsqueeze(-2).to(buf.dtype))
+
+
 class CraftBelief(BeliefModel):
     """CRAFT belief model ("craft"; "craft-sd" with `decode_state=True`)."""
 
     config_class = CraftConfig
+    # How an aligned step (every row at one position) runs on a GPU: "auto" replays one CUDA
+    # graph per bucket of positions (GRAPH_BUCKET), "off" runs it op by op. "buckets" runs the
+    # graphs' bucketed code without capturing it, on any device: how a CPU tests that path.
+    step_graphs = "auto"
 
     def __init__(self, config: CraftConfig):
         super().__init__(config)
@@ -397,44 +436,101 @@ class CraftBelief(BeliefModel):
         # masks; rows at different positions (after a per-row `clear`) by index, with masks.
         self._grow(cache, n_max + 1)
         P = self._step_weights()
-        cfg = self.config
-        B, d, H = state.shape[0], cfg.d_model, cfg.n_heads
-        hd, eps = d // H, self.ln_state.eps
-        end = n_max + 1
+        _, state_in, reward_in = cache.inputs
+        state_in.copy_(state)
+        reward_in.copy_(reward_token)
+        if aligned and self.step_graphs != "off" and (state.is_cuda
+                                                      or self.step_graphs == "buckets"):
+            return self._bucketed_step(cache, P, n_max)
         pos = cache.lengths
         if aligned:
-            rot = rot_s = P.rot[n_max]  # (hd/2,): the same for every row and head
-            self_mask = cross_mask = None
+            rot = P.rot[n_max]  # (hd/2,): the same for every row and head
+            at = _At(rot, rot, n_max + 1, n_max, None, None, n_max, None, None)
         else:
             rot = P.rot[pos][:, None]  # (B, 1, hd/2): over heads
-            rot_s = rot[:, None]  # and over the stacked query/key axis
-            rows = torch.arange(B, device=pos.device)
-            slots = torch.arange(end, device=pos.device)
+            slots = torch.arange(n_max + 1, device=pos.device)
             self_mask = (slots <= pos[:, None]).repeat(2, 1)[:, None, None]  # (2B, 1, 1, end)
             cross = slots[:n_max] < pos[:, None]  # (B, n_max)
             # rows at position 0 have nothing to attend to; let them see slot 0 to stay
             # finite, the caller replaces their output by the prior
             cross[:, 0] |= pos == 0
-            cross_mask = cross[:, None, None]
+            rows = torch.arange(pos.shape[0], device=pos.device)
+            # rot[:, None]: also over the stacked query/key axis
+            at = _At(rot, rot[:, None], n_max + 1, n_max, self_mask, cross[:, None, None],
+                     None, rows, pos)
+        if n_max == 0:
+            # every row is at its context's first token: the caller uses the prior, but the
+            # token's keys and values are cached
+            self._forward_step(cache, P, at, cross_attend=False)
+            return state.new_zeros(state.shape[0], 2 * self.config.latent_dim)
+        return self._forward_step(cache, P, at)
 
-        inputs, state_in, reward_in = cache.inputs  # (2, B, width), zero-padded
-        state_in.copy_(state)
-        reward_in.copy_(reward_token)
+    def _bucketed_step(self, cache: CraftCache, P: _StepWeights, n_max: int) -> Tensor:
+        """The aligned step with shapes fixed per bucket of positions: every row's position
+        read on the device from `cache.lengths`, written by index, and the attentions over the
+        bucket's slots, masked. On a GPU one CUDA graph per bucket replays it (a 5,000-token
+        meta-episode needs 10); on a CPU (`step_graphs = "buckets"`) it runs as is, which
+        is what tests of this code path can check there."""
+        bucket = min(-(-(n_max + 1) // GRAPH_BUCKET) * GRAPH_BUCKET, self.config.max_context_len)
+        self._grow(cache, bucket)
+        if not cache.lengths.is_cuda:
+            return self._forward_step(cache, P, self._bucket_at(cache, P, bucket)).clone()
+        if cache.graph_key is None or cache.graph_key[0] is not P or \
+                cache.graph_key[1] != cache.capacity:
+            # new weights or reallocated buffers: the graphs read the old addresses
+            cache.graphs.clear()
+            cache.graph_key = (P, cache.capacity, torch.cuda.graph_pool_handle())
+        if bucket not in cache.graphs:
+            at = self._bucket_at(cache, P, bucket)
+            side = torch.cuda.Stream()
+            side.wait_stream(torch.cuda.current_stream())
+            with torch.cuda.stream(side):  # warm-up run outside the graph, as capture needs
+                self._forward_step(cache, P, at)
+            torch.cuda.current_stream().wait_stream(side)
+            graph = torch.cuda.CUDAGraph()
+            try:
+                with torch.cuda.graph(graph, pool=cache.graph_key[2]):
+                    out = self._forward_step(cache, P, self._bucket_at(cache, P, bucket))
+            except RuntimeError as error:  # a kernel this torch cannot capture: op by op
+                warnings.warn(f"CRAFT step: CUDA graph capture failed ({error}); stepping "
+                              "without graphs", stacklevel=2)
+                self.step_graphs = "off"
+                return self._forward_step(cache, P, at).clone()
+            cache.graphs[bucket] = (graph, out)
+        graph, out = cache.graphs[bucket]
+        graph.replay()
+        return out.clone()
+
+    def _bucket_at(self, cache: CraftCache, P: _StepWeights, bucket: int) -> _At:
+        n = cache.lengths[:1]  # (1,): the position of every row, on the device
+        slots = torch.arange(bucket, device=n.device)
+        # a row at position 0 sees slot 0 in the cross-attention to stay finite; the caller
+        # replaces its output by the prior
+        cross = (slots < n) | (slots == 0)
+        rot = P.rot.index_select(0, n)  # (1, hd/2)
+        return _At(rot, rot, bucket, bucket, (slots <= n)[None, None, None],
+                   cross[None, None, None], None, None, n)
+
+    def _forward_step(self, cache: CraftCache, P: _StepWeights, at: _At,
+                      cross_attend: bool = True) -> Tensor:
+        """The step's network on the token in `cache.inputs`, at `at`; caches its keys and
+        values; returns (B, 2L)."""
+        cfg = self.config
+        inputs = cache.inputs[0]  # (2, B, width), zero-padded
+        B, d, H = inputs.shape[1], cfg.d_model, cfg.n_heads
+        hd, eps = d // H, self.ln_state.eps
         w1, b1, w2, b2 = P.embed
         x = torch.baddbmm(b2, torch.baddbmm(b1, inputs, w1).relu_(), w2)  # (2, B, d)
         for i in range(cfg.n_blocks):
             name = f"self{i}"
             buf, (keys, values) = cache.buffers[name], cache.views[name]
             y = torch.baddbmm(P.qkv[i][1], F.layer_norm(x, (d,), eps=eps), P.qkv[i][0])
-            _rotate_(y[..., :2 * d].view(2, B, 2, H, hd), rot_s)  # queries and keys
-            kv = y[..., d:].view(2, B, 2, H, hd)
-            if aligned:
-                buf[..., n_max, :] = kv
-            else:
-                buf.permute(1, 4, 0, 2, 3, 5)[rows, pos] = kv.transpose(0, 1).to(buf.dtype)
+            _rotate_(y[..., :2 * d].view(2, B, 2, H, hd), at.rot_s)  # queries and keys
+            at.write(buf, y[..., d:].view(2, B, 2, H, hd))
             q = y[..., :d].to(buf.dtype).reshape(2 * B, H, 1, hd)
-            a = F.scaled_dot_product_attention(q, keys[:, :, :end], values[:, :, :end],
-                                               attn_mask=self_mask)
+            a = F.scaled_dot_product_attention(q, keys[:, :, :at.self_len],
+                                               values[:, :, :at.self_len],
+                                               attn_mask=at.self_mask)
             x = x + torch.baddbmm(P.proj[i][1], a.reshape(2, B, d).to(x.dtype), P.proj[i][0])
             w1, b1, w2, b2 = P.ffn[i]
             g = F.gelu(torch.baddbmm(b1, F.layer_norm(x, (d,), eps=eps), w1))
@@ -444,20 +540,15 @@ class CraftBelief(BeliefModel):
         # at t reads slots < t only (h_{t-1}), so writing them first changes nothing
         qkv = torch.baddbmm(P.cross_qkv[1], torch.cat([F.layer_norm(u[:1], (d,), eps=eps), u]),
                             P.cross_qkv[0])  # (3, B, d): block 0's query, keys, values
-        _rotate_(qkv[:2].view(2, B, H, hd), rot)
+        _rotate_(qkv[:2].view(2, B, H, hd), at.rot)
         for i in range(cfg.n_blocks):
-            buf = cache.buffers[f"cross{i}"]
             kv = qkv[1:] if i == 0 else torch.bmm(u, P.cross_kv[i])
             kv = kv.view(2, B, H, hd)
             if i > 0:
-                _rotate_(kv[0], rot)
-            if aligned:
-                buf[..., n_max, :] = kv
-            else:
-                buf.permute(1, 3, 0, 2, 4)[rows, pos] = kv.transpose(0, 1).to(buf.dtype)
-        if n_max == 0:
-            # every row is at its context's first token: the caller uses the prior
-            return state.new_zeros(B, 2 * cfg.latent_dim)
+                _rotate_(kv[0], at.rot)
+            at.write(cache.buffers[f"cross{i}"], kv)
+        if not cross_attend:
+            return u[0]
         h = u[0]
         for i in range(cfg.n_blocks):
             buf, (keys, values) = cache.buffers[f"cross{i}"], cache.views[f"cross{i}"]
@@ -466,10 +557,10 @@ class CraftBelief(BeliefModel):
             else:
                 q = torch.addmm(P.cross_q[i][1], F.layer_norm(h, (d,), eps=eps),
                                 P.cross_q[i][0])
-                _rotate_(q.view(B, H, hd), rot)
+                _rotate_(q.view(B, H, hd), at.rot)
             a = F.scaled_dot_product_attention(
-                q.to(buf.dtype).view(B, H, 1, hd), keys[:, :, :n_max], values[:, :, :n_max],
-                attn_mask=cross_mask)
+                q.to(buf.dtype).view(B, H, 1, hd), keys[:, :, :at.cross_len],
+                values[:, :, :at.cross_len], attn_mask=at.cross_mask)
             h = h + torch.addmm(P.cross_proj[i][1], a.reshape(B, d).to(h.dtype),
                                 P.cross_proj[i][0])
             w1, b1, w2, b2 = P.cross_ffn[i]

@@ -158,3 +158,37 @@ def test_craft_step_writes_its_cache_in_place():
     mu_s, _ = run_steps(belief, grown, states, rho, resets, actions)
     assert grown.capacity == 512
     assert (mu_s - belief.infer(states, rho, resets)[0]).abs().max() < 1e-5
+
+
+def test_craft_bucketed_step_equals_infer(monkeypatch):
+    """The code a GPU captures as CUDA graphs (positions read on the device, writes by index,
+    attention over a whole bucket of slots under masks), run uncaptured on the CPU."""
+    from craft_model import modeling_craft
+
+    monkeypatch.setattr(modeling_craft, "GRAPH_BUCKET", 64)  # 300 steps cross 5 buckets
+    belief = tiny("craft")
+    belief.step_graphs = "buckets"
+    calls = []
+    bucketed = belief._bucketed_step
+    monkeypatch.setattr(belief, "_bucketed_step",
+                        lambda *a: calls.append(a[2]) or bucketed(*a))
+    states, rho, resets, actions = meta_episode(B=3, T=300, seed=6)
+    mu, std = belief.infer(states, rho, resets)
+    for kv_dtype, tol in ((None, 1e-5), (torch.bfloat16, 2e-2)):
+        calls.clear()
+        mu_s, std_s = run_steps(belief, belief.start(3, kv_dtype), states, rho, resets, actions)
+        assert len(calls) == 300  # every step took the bucketed path
+        assert (mu_s - mu).abs().max() < tol
+        assert (std_s - std).abs().max() < tol
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_craft_cuda_graph_step_equals_infer():
+    belief = tiny("craft").cuda()
+    states, rho, resets, actions = (t.cuda() for t in meta_episode(B=3, T=600, seed=7))
+    mu, std = belief.infer(states, rho, resets)
+    cache = belief.start(3)
+    mu_s, std_s = run_steps(belief, cache, states, rho, resets, actions)
+    assert len(cache.graphs) == 2  # positions 0-511 and 512-599: one graph per bucket
+    assert (mu_s - mu).abs().max() < 1e-4
+    assert (std_s - std).abs().max() < 1e-4
