@@ -74,7 +74,11 @@ def collection_features(state_dim: int, action_dim: int, record_actions: bool,
     if relabel:
         features |= {
             "next.reward_relabel": _feature("float32", (relabel,)),
-            "observation.goal_relabel": _feature("float32", (relabel, 3)),
+            # flat (x0, y0, z0, x1, ...): lerobot's aggregate_datasets (--backend ray's merge)
+            # cannot convert a 2-D (K, 3) feature
+            "observation.goal_relabel": _feature(
+                "float32", (3 * relabel,), [f"{axis}{k}" for k in range(relabel)
+                                            for axis in "xyz"]),
             "variation_index_relabel": _feature("int64", (relabel,)),
         }
     return features

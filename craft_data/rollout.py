@@ -155,7 +155,7 @@ def run_meta_episode(spec: MetaEpisodeSpec) -> dict[str, np.ndarray]:
     Keys: ``observation.state`` (N, 39) float32 with the goal zeroed, ``observation.goal``
     (N, 3), ``action`` (N, 4), ``next.reward`` (N,), ``next.done`` (N,), ``next.success`` (N,),
     ``episode_in_meta`` (N,) and ``frame_index`` (N,); with K ``spec.relabels`` also
-    ``next.reward_relabel`` (N, K), ``observation.goal_relabel`` (N, K, 3) and
+    ``next.reward_relabel`` (N, K), ``observation.goal_relabel`` (N, K, 3) (stored flat, K * 3) and
     ``variation_index_relabel`` (N, K).
     """
     env, policy = _CACHE.get(spec.task_name)

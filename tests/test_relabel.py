@@ -92,7 +92,8 @@ def test_relabelling_leaves_the_real_frames_alone(relabelled, tmp_path):
     assert settings["relabel"] == 2 and "--relabel 2" in settings["collect_flags"]
     info = read_info(relabelled)["features"]
     assert info["next.reward_relabel"]["shape"] == [2]
-    assert info["observation.goal_relabel"]["shape"] == [2, 3]
+    assert info["observation.goal_relabel"]["shape"] == [6]  # (x, y, z) of each relabel
+    assert info["observation.goal_relabel"]["names"][3:] == ["x1", "y1", "z1"]
     assert info["variation_index_relabel"]["dtype"] == "int64"
 
 
