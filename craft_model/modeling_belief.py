@@ -330,16 +330,20 @@ class BeliefModel(nn.Module):
         n_min, n_max = torch.stack(torch.aminmax(cache.lengths)).tolist()
         self._check_context_len(n_max + 1)
         dtype = self.state_mean.dtype
-        first = cache.lengths == 0  # (B,)
-        reset = reset.bool() | first
+        # rows at a context's first token (none when n_min > 0: the ops are skipped)
+        first = cache.lengths == 0 if n_min == 0 else None  # (B,)
+        reset = reset.bool() if first is None else reset.bool() | first
         rho = self._norm_rewards(arrival_reward.to(dtype)).masked_fill(reset, 0.0)
         reward_token = torch.stack([rho, reset.to(dtype)], dim=-1)  # (B, 2)
         prev_action = None
         if self.uses_actions:
-            prev_action = self._check_actions(action, (B,)).masked_fill(first[:, None], 0.0)
+            prev_action = self._check_actions(action, (B,))
+            if first is not None:
+                prev_action = prev_action.masked_fill(first[:, None], 0.0)
         stats = self._step(cache, self._norm_states(state.to(dtype)), reward_token, prev_action,
                            n_max, n_min == n_max)
-        stats = stats.masked_fill(first[:, None], 0.0)  # prior: mu 0, log-variance 0
+        if first is not None:
+            stats = stats.masked_fill(first[:, None], 0.0)  # prior: mu 0, log-variance 0
         cache.lengths += 1
         mu, logvar = stats.chunk(2, dim=-1)
         return mu, torch.exp(0.5 * logvar)

@@ -434,6 +434,11 @@ class CraftBelief(BeliefModel):
         # stacks together (one SDPA over both streams' caches), then the cross-attention.
         # Aligned rows (all at position n_max: a rollout) write by slice and attend without
         # masks; rows at different positions (after a per-row `clear`) by index, with masks.
+        if torch.is_autocast_enabled(state.device.type):
+            # the step's precision is its cache's (kv_dtype); autocast would round the packed
+            # weights' products and the residual stream to bf16 as well
+            with torch.autocast(state.device.type, enabled=False):
+                return self._step(cache, state, reward_token, prev_action, n_max, aligned)
         self._grow(cache, n_max + 1)
         P = self._step_weights()
         _, state_in, reward_in = cache.inputs
