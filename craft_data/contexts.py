@@ -236,12 +236,13 @@ def load_contexts(
 def _add_relabels(data: ContextData, parts, with_goals: bool) -> None:
     """The relabelled views of every part, padded to the most relabels of any part (padding:
     group -1, rewards NaN, never a view)."""
-    k = max(p[1][RELABEL_REWARD_KEY].shape[1] for p in parts)
+    # lerobot stores a (1,) feature as a scalar column: K = 1 reads back 1-D
+    k = max(p[1][RELABEL_REWARD_KEY].reshape(len(p[2]), -1).shape[1] for p in parts)
     rewards, goals, groups = [], [], []
     first_context = 0
     for _source, cols, episode, _tasks, _offset in parts:
         n = len(episode)
-        own = cols[RELABEL_REWARD_KEY].astype(np.float32, copy=False)
+        own = cols[RELABEL_REWARD_KEY].reshape(n, -1).astype(np.float32, copy=False)
         reward = np.full((n, k), np.nan, np.float32)
         reward[:, :own.shape[1]] = own
         rewards.append(reward)

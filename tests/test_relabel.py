@@ -233,3 +233,20 @@ def test_pretrain_relabel_runs_records_and_refuses(relabelled, tmp_path):
                           "--device", "cpu")
     assert result.exit_code == 2 and "no relabelled rewards" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.stderr
+
+
+def test_datasets_with_other_relabel_counts_mix(relabelled, tmp_path):
+    """K = 1 (lerobot stores a (1,) column as a scalar) beside K = 2: padded, never a view."""
+    one = tmp_path / "one"
+    collect(CollectConfig(out=one, benchmark="reach-v3", split="train", variations=2,
+                          episodes_per_meta=1, max_steps=10, relabel=1, workers=1),
+            show_progress=False)
+    data = load_contexts([relabelled, one], with_goals=True, with_relabels=True)
+    assert data.relabel_rewards.shape == (260, 2)
+    assert np.isfinite(data.relabel_rewards[240:, 0]).all()
+    assert np.isnan(data.relabel_rewards[240:, 1]).all()
+    assert list(data.relabel_groups[3:, 1]) == [-1, -1]
+    # the second dataset's variations 0 and 1 relabel each other, in its own groups
+    assert list(data.relabel_groups[3:, 0]) == list(data.context_groups[[4, 3]])
+    contexts, views = data.views(np.arange(5))
+    assert len(views) == 3 * 3 + 2 * 2
