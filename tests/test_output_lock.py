@@ -98,6 +98,8 @@ def test_pretrain_finetune_evaluate_and_import_are_refused_while_another_writes(
                      "--variations", "1", "--episodes-per-meta", "1", "--max-steps", "5",
                      "--out", out],
         "collect": ["collect", out, *FLAGS],
+        "import-mcap": ["import-mcap", mcap, out, "--state-topic", "/s", "--state-field", "x",
+                        "--reward-topic", "/r", "--reward-field", "v"],
     }
     with held_by_another_process(out) as holder:
         for name, args in commands.items():
