@@ -1,7 +1,7 @@
 """Cost of one incremental CRAFT belief `step` against the memory floor of reading its cache.
 
     python bench/belief_step.py [--contexts 2 1000 2500 5000] [--batch 4] [--threads 1]
-                                [--kv-dtype bfloat16 float32]
+                                [--kv-dtype bfloat16 float32] [--device cuda --step-graphs auto off]
 
 On the CPU a step at a long context is bound by reading the keys and values its three
 attentions cached. For each context length T and each `--kv-dtype` (the dtype of the cache,
@@ -13,12 +13,15 @@ their ratio, and the fixed part of the step (the step at T = 2, where almost not
 The timed caches are filled with random keys and values (the cost does not depend on them);
 separately, a run of `--check-len` real steps is compared with a float32 `infer` of the same
 frames, and its largest difference printed, so that every figure is of a step that computes the
-right numbers. Default model sizes are the paper's (d 256, 1 block, 4 heads, FFN 512).
+right numbers. On a GPU, `--step-graphs auto off` times the step replayed as CUDA graphs
+(one per bucket of positions) and op by op. Default model sizes are the paper's (d 256,
+1 block, 4 heads, FFN 512).
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import statistics
 import time
 
@@ -90,9 +93,9 @@ def floor_seconds(cache, context: int, device: torch.device, repeats: int) -> tu
     layouts that read them on a CPU)."""
     rows, bytes_read, dtype, head = 0, 0, None, 0
     for buf in cache.buffers.values():
-        B, H, _, hd = buf.shape
-        rows += B * H
-        bytes_read += B * H * context * hd * buf.element_size()
+        n, hd = buf.shape[:-2].numel(), buf.shape[-1]  # rows of keys or values, head size
+        rows += n
+        bytes_read += n * context * hd * buf.element_size()
         dtype, head = buf.dtype, hd
     kv = torch.randn(rows, context, head, device=device).to(dtype)
     p = torch.randn(rows, 1, context, device=device).to(dtype)
@@ -112,6 +115,8 @@ def main() -> None:
                         help="steps compared with a float32 infer (0: no check)")
     parser.add_argument("--kv-dtype", nargs="+", default=["bfloat16", "float32"],
                         choices=["float32", "bfloat16"], help="dtype of the step's cache")
+    parser.add_argument("--step-graphs", nargs="+", default=["auto"], choices=["auto", "off"],
+                        help="CraftBelief.step_graphs: on a GPU, auto replays CUDA graphs")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch CPU threads (0: torch's choice)")
     args = parser.parse_args()
@@ -123,36 +128,36 @@ def main() -> None:
                           max_context_len=max(*args.contexts, 10_000)).to(device).eval()
     print(f"craft step, device {device}, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads")
-    print(f"{'kv':>8} {'batch':>5} {'T':>6} {'step ms':>8} {'floor ms':>9} {'MB read':>8} "
-          f"{'step/floor':>10}")
+    print(f"{'graphs':>6} {'kv':>8} {'batch':>5} {'T':>6} {'step ms':>8} {'floor ms':>9} "
+          f"{'MB read':>8} {'step/floor':>10}")
     results = {}
-    for batch in args.batch:
-        for kv in args.kv_dtype:
-            dtype = getattr(torch, kv)
-            for T in args.contexts:
-                cache = filled_cache(belief, batch, T - 1, dtype)
-                states, rho, resets = frames(batch, 1, args.state_dim, args.episode, device)
-                resets.zero_()
+    for graphs, batch, kv in itertools.product(args.step_graphs, args.batch, args.kv_dtype):
+        belief.step_graphs = graphs
+        dtype = getattr(torch, kv)
+        for T in args.contexts:
+            cache = filled_cache(belief, batch, T - 1, dtype)
+            states, rho, resets = frames(batch, 1, args.state_dim, args.episode, device)
+            resets.zero_()
 
-                def step(cache=cache, states=states, rho=rho, resets=resets):
-                    belief.step(cache, states[:, 0], rho[:, 0], resets[:, 0])
+            def step(cache=cache, states=states, rho=rho, resets=resets):
+                belief.step(cache, states[:, 0], rho[:, 0], resets[:, 0])
 
-                def rewind(cache=cache, T=T):
-                    cache.lengths.fill_(T - 1)
+            def rewind(cache=cache, T=T):
+                cache.lengths.fill_(T - 1)
 
-                step_s = median_time(step, device, args.repeats, rewind)
-                floor_s, nbytes = floor_seconds(cache, T, device, args.repeats)
-                results[batch, kv, T] = step_s
-                print(f"{kv:>8} {batch:>5} {T:>6} {step_s * 1e3:>8.3f} {floor_s * 1e3:>9.3f} "
-                      f"{nbytes / 1e6:>8.1f} {step_s / floor_s:>10.2f}")
-            if 2 in args.contexts:
-                print(f"{kv:>8} {batch:>5}  fixed part (step at T = 2): "
-                      f"{results[batch, kv, 2] * 1e3:.3f} ms")
-            if args.check_len:
-                diff = check(belief, batch, args.check_len, dtype, device, args.state_dim,
-                             args.episode)
-                print(f"{kv:>8} {batch:>5}  {args.check_len} steps vs float32 infer: "
-                      f"max |diff| {diff:.2e}")
+            step_s = median_time(step, device, args.repeats, rewind)
+            floor_s, nbytes = floor_seconds(cache, T, device, args.repeats)
+            results[graphs, batch, kv, T] = step_s
+            print(f"{graphs:>6} {kv:>8} {batch:>5} {T:>6} {step_s * 1e3:>8.3f} "
+                  f"{floor_s * 1e3:>9.3f} {nbytes / 1e6:>8.1f} {step_s / floor_s:>10.2f}")
+        if 2 in args.contexts:
+            print(f"{graphs:>6} {kv:>8} {batch:>5}  fixed part (step at T = 2): "
+                  f"{results[graphs, batch, kv, 2] * 1e3:.3f} ms")
+        if args.check_len:
+            diff = check(belief, batch, args.check_len, dtype, device, args.state_dim,
+                         args.episode)
+            print(f"{graphs:>6} {kv:>8} {batch:>5}  {args.check_len} steps vs float32 "
+                  f"infer: max |diff| {diff:.2e}")
 
 
 if __name__ == "__main__":

@@ -7,8 +7,9 @@
 #   1. pretraining tokens/s of the full craft training step (paper sizes, batch 10, context 500)
 #      on the CPU and on the GPU (bf16 autocast, fused attention), with the GPU's peak memory
 #      at context 5,000 (bench/pretrain_throughput.py);
-#   2. the belief's incremental step on the GPU at context 5,000, batch 1 and 10, against a full
-#      infer (bench/belief_step.py);
+#   2. the belief's incremental step on the GPU at contexts 2, 1,000 and 5,000, batch 4 and 10,
+#      bf16 and float32 cache, with and without CUDA graphs, beside the floor of reading its
+#      cache, and its largest difference from a float32 infer (bench/belief_step.py);
 #   3. finetune frames/s, `craft finetune --belief craft --belief-mode scratch` (online ELBO
 #      updates, the paper's setting), 10 environments x 1 episode of 500 steps per update, two
 #      updates, on the CPU and on the GPU (from each run's metrics.jsonl: the last update).
@@ -94,13 +95,10 @@ if [ -n "$GPU" ]; then
 fi
 
 echo
-echo "== 2. belief step on the GPU (craft, context 5,000)"
+echo "== 2. belief step on the GPU (craft, contexts 2 to 5,000; CUDA graphs on and off)"
 if [ -n "$GPU" ]; then
-  KV=()
-  if "$PY" bench/belief_step.py --help 2>/dev/null | grep -q -- --kv-dtype; then
-    KV=(--kv-dtype float32 bfloat16)
-  fi
-  run 90 "$PY" bench/belief_step.py --device cuda --context 5000 --batch 1 10 "${KV[@]}"
+  run 120 "$PY" bench/belief_step.py --device cuda --contexts 2 1000 5000 --batch 4 10 \
+    --kv-dtype bfloat16 float32 --step-graphs auto off --check-len 600
 else
   echo "  skipped: no GPU"
 fi
