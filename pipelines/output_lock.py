@@ -34,8 +34,10 @@ LOCK_SUFFIX = ".craft-lock"
 
 
 def lock_path(out: Path) -> Path:
+    """The lock file of output directory ``out``; its parent resolved, so that two spellings
+    of one place (relative, through a symlink) share one lock."""
     out = Path(out).expanduser().absolute()
-    return out.with_name(f".{out.name}{LOCK_SUFFIX}")
+    return out.parent.resolve() / f".{out.name}{LOCK_SUFFIX}"
 
 
 def _holder(path: Path) -> str:
