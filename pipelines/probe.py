@@ -6,7 +6,8 @@ contexts longer than p:
 
 - ``accuracy``: a multinomial logistic regression (small L2) from the latent mean mu_p to the
   task name;
-- ``goal_r2``: a ridge regression from mu_p to the hidden goal ``observation.goal``; R^2 = 1 -
+- ``goal_r2``: a ridge regression from mu_p to the hidden goal ``observation.goal`` (its
+  penalty chosen by cross-validation inside each fit side, see ``RIDGE_L2``); R^2 = 1 -
   SSE / SST per goal coordinate, averaged over the coordinates that vary (a constant
   coordinate, SST 0, is left out rather than giving NaN; None if none varies);
 - ``goal_r2_state``: the same ridge probe from the state s_p alone, and ``goal_r2_joint`` from
@@ -64,7 +65,11 @@ from craft_model.modeling_belief import MIN_STD
 
 DEFAULT_POSITIONS = (1, 10, 100, 500, 1000)
 DEFAULT_FOLDS = 5
-L2 = 1e-3  # per-sample weight penalty of both probes (features are standardised)
+L2 = 1e-3  # per-sample weight penalty of the logistic probe (features are standardised)
+# the ridge probe's penalties, one chosen per fit by cross-validation inside the fit side: a
+# fixed small one overfits ~40 state features on a hundred contexts, and a feature that is
+# nearly constant where it is fitted (an untouched object) would carry any weight it gets
+RIDGE_L2 = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)
 BATCH_FRAMES = 8_192  # frames per inference batch: bounds memory whatever the context length
 ACTIVE_KL = 0.05  # nats: a latent dimension with less mean KL to N(0, 1) carries nothing
 GOAL_METRICS = ("goal_r2", "goal_r2_state", "goal_r2_joint", "goal_gain",
@@ -233,10 +238,15 @@ def grouped_folds(groups: np.ndarray, labels: np.ndarray, folds: int, seed: int)
 
 
 def _standardise(fit: np.ndarray, *others: np.ndarray) -> list[np.ndarray]:
-    """Scale by the fit side's statistics; a constant feature is only centred."""
+    """Scale by the fit side's statistics; a constant feature is only centred. The other sides
+    are clipped to the fit side's range: a feature all but constant where the probe is fitted
+    (an object no fitted context touched) must not extrapolate its weight to values never
+    fitted, which would score a probe by one outlier."""
     mean, std = fit.mean(0), fit.std(0)
     std = np.where(std < MIN_STD, 1.0, std)
-    return [(x - mean) / std for x in (fit, *others)]
+    scaled = (fit - mean) / std
+    low, high = (scaled.min(0), scaled.max(0)) if len(fit) else (0.0, 0.0)
+    return [scaled, *(np.clip((x - mean) / std, low, high) for x in others)]
 
 
 def fit_logistic(x: np.ndarray, labels: np.ndarray, n_classes: int, l2: float = L2,
@@ -273,6 +283,23 @@ def fit_ridge(x: np.ndarray, y: np.ndarray, l2: float = L2) -> np.ndarray:
     gram = xc.T @ xc / len(x) + l2 * np.eye(x.shape[1])
     W = np.linalg.solve(gram, xc.T @ (y - y_mean) / len(x))
     return np.vstack([W, y_mean - x_mean @ W])
+
+
+def fit_ridge_cv(x: np.ndarray, y: np.ndarray, fold: np.ndarray,
+                 l2s: Sequence[float] = RIDGE_L2) -> np.ndarray:
+    """``fit_ridge`` with the penalty of ``l2s`` that predicts best across ``fold``'s folds of
+    these rows (each fold predicted by the fit on the others); the smallest penalty with one
+    fold."""
+    folds = np.unique(fold)
+    if len(folds) < 2:
+        return fit_ridge(x, y, l2s[0])
+    errors = np.zeros(len(l2s))
+    for k in folds:
+        test, train = fold == k, fold != k
+        for i, l2 in enumerate(l2s):
+            errors[i] += ((_with_bias(x[test]) @ fit_ridge(x[train], y[train], l2)
+                           - y[test]) ** 2).sum()
+    return fit_ridge(x, y, l2s[int(np.argmin(errors))])
 
 
 def _with_bias(x: np.ndarray) -> np.ndarray:
@@ -323,7 +350,8 @@ def cross_val_accuracy(x: np.ndarray, labels: np.ndarray, fold: np.ndarray,
 
 def cross_val_r2(x: np.ndarray, y: np.ndarray, fold: np.ndarray) -> float | None:
     """R^2 (``r2_score``) of the pooled out-of-fold ridge predictions."""
-    scored, pred = out_of_fold(x, fold, lambda xf, train: fit_ridge(xf, y[train]),
+    scored, pred = out_of_fold(x, fold,
+                               lambda xf, train: fit_ridge_cv(xf, y[train], fold[train]),
                                lambda W, xt: _with_bias(xt) @ W)
     return r2_score(y[scored], pred) if scored.any() else None
 
