@@ -18,12 +18,19 @@ PYTHON ?= $(shell for p in python3.12 python3.13 python3; do \
 
 setup: $(STAMP)
 
+# bash for pipefail: a failing pip fails the set-up, though its output goes through grep
+$(STAMP): SHELL := /bin/bash
+$(STAMP): .SHELLFLAGS := -o pipefail -c
 $(STAMP): pyproject.toml
 	@if [ -z "$(PYTHON)" ]; then echo "error: Python 3.12 or 3.13 not found (install it, or pass PYTHON=...)" >&2; exit 2; fi
 	rm -rf $(VENV)
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ".[test,cluster]"
+	$(PY) -m pip install -qq --disable-pip-version-check --upgrade pip
+	@# pip's progress (what it collects, downloads, installs), not its warnings: setuptools'
+	@# notes on the editable build are Python warnings (PYTHONWARNINGS), pip's own are lines
+	@# "WARNING: ..." (e.g. an index of the local pip config that is not there); errors stay
+	PYTHONWARNINGS=ignore::UserWarning $(PY) -m pip install --disable-pip-version-check \
+	  -e ".[test,cluster]" 2>&1 | { grep --line-buffered -v '^WARNING: ' || true; }
 	touch $(STAMP)
 
 lint: $(STAMP)
