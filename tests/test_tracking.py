@@ -11,11 +11,10 @@ from pathlib import Path
 import pytest
 from conftest import invoke_craft, tiny_sizes
 
-pytest.importorskip("wandb")
-
 
 @pytest.fixture
 def wandb_offline(tmp_path, monkeypatch) -> Path:
+    pytest.importorskip("wandb")  # the extra tracking (the test extra brings it)
     directory = tmp_path / "wandb-dir"
     directory.mkdir()
     monkeypatch.setenv("WANDB_MODE", "offline")
