@@ -479,7 +479,7 @@ class CraftBelief(BeliefModel):
         bucket = min(-(-(n_max + 1) // GRAPH_BUCKET) * GRAPH_BUCKET, self.config.max_context_len)
         self._grow(cache, bucket)
         if not cache.lengths.is_cuda:
-            return self._forward_step(cache, P, self._bucket_at(cache, P, bucket)).clone()
+            return self._forward_step(cache, P, self._bucket_at(cache, P, bucket))
         if cache.graph_key is None or cache.graph_key[0] is not P or \
                 cache.graph_key[1] != cache.capacity:
             # new weights or reallocated buffers: the graphs read the old addresses
