@@ -474,10 +474,11 @@ class CraftBelief(BeliefModel):
         """The aligned step with shapes fixed per bucket of positions: every row's position
         read on the device from `cache.lengths`, written by index, and the attentions over the
         bucket's slots, masked. On a GPU one CUDA graph per bucket replays it (a 5,000-token
-        meta-episode needs 10); on a CPU (`step_graphs = "buckets"`) it runs as is, which
-        is what tests of this code path can check there."""
-        bucket = min(-(-(n_max + 1) // GRAPH_BUCKET) * GRAPH_BUCKET, self.config.max_context_len)
-        self._grow(cache, bucket)
+        meta-episode reserved at once needs 10; a growing cache recaptures after each
+        doubling); on a CPU (`step_graphs = "buckets"`) it runs as is, which is what tests of
+        this code path can check there."""
+        # (the caller grew the cache to hold position n_max: a bucket never passes its end)
+        bucket = min(-(-(n_max + 1) // GRAPH_BUCKET) * GRAPH_BUCKET, cache.capacity)
         if not cache.lengths.is_cuda:
             return self._forward_step(cache, P, self._bucket_at(cache, P, bucket))
         if cache.graph_key is None or cache.graph_key[0] is not P or \

@@ -188,6 +188,7 @@ def test_craft_cuda_graph_step_equals_infer():
     states, rho, resets, actions = (t.cuda() for t in meta_episode(B=3, T=600, seed=7))
     mu, std = belief.infer(states, rho, resets)
     cache = belief.start(3)
+    belief.reserve(cache, 600)
     mu_s, std_s = run_steps(belief, cache, states, rho, resets, actions)
     assert len(cache.graphs) == 2  # positions 0-511 and 512-599: one graph per bucket
     assert (mu_s - mu).abs().max() < 1e-4
