@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
+import signal
 import subprocess
 import sys
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -36,6 +41,29 @@ def run_craft(*args: str, check: bool = True, **kwargs) -> subprocess.CompletedP
         raise AssertionError(f"craft {' '.join(map(str, args))} exited {result.returncode}:\n"
                              f"{result.stdout}\n{result.stderr}")
     return result
+
+
+@contextlib.contextmanager
+def collect_killed_when(out: Path, flags: list[str], ready: Callable[[Path], bool],
+                        timeout_s: float = 120.0) -> Iterator[None]:
+    """``craft collect OUT FLAGS`` in a fresh process, killed with SIGKILL (the main process
+    only: its workers are orphaned, as after a real kill) once ``ready(out)``; the body runs
+    after the kill (a ``--resume``, say), then any orphaned worker is killed too."""
+    proc = subprocess.Popen([sys.executable, "-m", "cli.main", "collect", str(out), *flags],
+                            cwd=REPO, start_new_session=True, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while not ready(out):
+            assert proc.poll() is None, f"finished before the kill: {proc.stderr.read()}"
+            assert time.monotonic() < deadline
+            time.sleep(0.002)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        yield
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
 
 
 def invoke_craft(*args: str):

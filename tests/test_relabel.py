@@ -7,19 +7,13 @@ pretraining must take the relabelled views without letting a held-out goal into 
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import signal
-import subprocess
-import sys
-import time
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from conftest import REPO, invoke_craft, run_craft
+from conftest import collect_killed_when, invoke_craft, run_craft
 from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 from test_resume import dataset_contents
 
@@ -142,22 +136,10 @@ def test_a_killed_relabelled_collection_resumes_to_the_uninterrupted_one(relabel
              "--episodes-per-meta", "2", "--max-steps", "40", "--noise", "0.1", "--seed", "0",
              "--relabel", "2", "--commit-every", "80", "--workers", "1", "--quiet"]
     out = tmp_path / "ds"
-    proc = subprocess.Popen([sys.executable, "-m", "cli.main", "collect", str(out), *flags],
-                            cwd=REPO, start_new_session=True, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
-    try:
-        deadline = time.monotonic() + 120
-        # killed past the first meta-episode's commit, before the last
-        while not any((out / ".craft" / "commits").glob("00000[12]/manifest.json")):
-            assert proc.poll() is None, f"finished before the kill: {proc.stderr.read()}"
-            assert time.monotonic() < deadline
-            time.sleep(0.002)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait()
+    # killed past the first meta-episode's commit, before the last
+    with collect_killed_when(out, flags, lambda o: any(
+            (o / ".craft" / "commits").glob("00000[12]/manifest.json"))):
         run_craft("collect", out, *flags, "--resume")
-    finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGKILL)
     assert not (out / ".craft").exists()
     assert dataset_contents(out) == dataset_contents(relabelled)
 

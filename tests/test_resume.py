@@ -2,18 +2,12 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
-from conftest import REPO, run_craft
+from conftest import collect_killed_when, run_craft
 
 from pipelines.collect import CollectConfig, collect
 
@@ -69,26 +63,12 @@ KILL_POINTS = {
 @pytest.mark.parametrize("point", list(KILL_POINTS))
 def test_kill_then_resume_gives_the_uninterrupted_dataset(tmp_path, reference, point):
     out = tmp_path / "ds"
-    proc = subprocess.Popen([sys.executable, "-m", "cli.main", "collect", str(out), *FLAGS],
-                            cwd=REPO, start_new_session=True, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
-    try:
-        deadline = time.monotonic() + 120
-        while not (out.exists() and KILL_POINTS[point](out)):
-            assert proc.poll() is None, f"finished before the kill point: {proc.stderr.read()}"
-            assert time.monotonic() < deadline
-            time.sleep(0.002)
-        os.kill(proc.pid, signal.SIGKILL)  # the main process only: workers are orphaned
-        proc.wait()
-
+    with collect_killed_when(out, FLAGS, lambda o: o.exists() and KILL_POINTS[point](o)):
         info = run_craft("info", out)
         assert "collection incomplete" in info.stdout
         assert "--resume" in info.stdout and "reach-v3" in info.stdout
         assert json.loads(run_craft("info", out, "--json").stdout)["complete"] is False
 
         run_craft("collect", out, *FLAGS, "--resume")
-    finally:
-        with contextlib.suppress(ProcessLookupError):  # orphaned workers, if any are left
-            os.killpg(proc.pid, signal.SIGKILL)
     assert not (out / ".craft").exists()
     assert dataset_contents(out) == dataset_contents(reference)
