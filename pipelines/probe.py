@@ -349,7 +349,13 @@ def cross_val_accuracy(x: np.ndarray, labels: np.ndarray, fold: np.ndarray,
 
 
 def cross_val_r2(x: np.ndarray, y: np.ndarray, fold: np.ndarray) -> float | None:
-    """R^2 (``r2_score``) of the pooled out-of-fold ridge predictions."""
+    """R^2 (``r2_score``) of the pooled out-of-fold ridge predictions; None where some fit side
+    holds a single target value (one variation: a probe fitted there can only predict it)."""
+    y2 = y.reshape(len(y), -1)
+    for k in np.unique(fold):
+        fit = y2[fold != k]
+        if len(fit) and not (fit.std(0) > MIN_STD).any():
+            return None
     scored, pred = out_of_fold(x, fold,
                                lambda xf, train: fit_ridge_cv(xf, y[train], fold[train]),
                                lambda W, xt: _with_bias(xt) @ W)

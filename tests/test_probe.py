@@ -124,6 +124,9 @@ def test_ridge_r2_linear_noise_and_constant_dims():
     with_constant = np.c_[y, np.full(len(y), 0.7)]  # a constant goal dim: left out, no NaN
     assert cross_val_r2(x, with_constant, fold) == pytest.approx(cross_val_r2(x, y, fold))
     assert r2_score(np.ones((5, 3)), np.zeros((5, 3))) is None
+    # two variations, one goal each: every fit side holds one goal, nothing to score
+    two = np.repeat([0, 1], 5)
+    assert cross_val_r2(x[:10], np.repeat([[0.1, 0.2], [0.4, 0.3]], 5, axis=0), two) is None
     assert r2_score(np.array([0.0, 1.0, 2.0]), np.array([0.0, 1.0, 2.0])) == 1.0
 
 
