@@ -34,7 +34,6 @@ mean action, on ``variations`` meta-episodes of each train and test task.
 from __future__ import annotations
 
 import itertools
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,6 +42,7 @@ import numpy as np
 import torch
 
 from pipelines.run_groups import RunGroup, RunRecord, group_runs, load_runs
+from pipelines.seen_tasks import collection_settings
 
 DPI = 200
 # (file stem, title, y label, key of the value, key subtracted from it or None)
@@ -293,24 +293,13 @@ def dataset_latents(record: RunRecord, data, config: PlotConfig) -> Latents:
             contexts += [c] * len(mu)
     if not mus or not sum(len(m) for m in mus):
         raise ValueError(f"{config.dataset} has no meta-episode longer than one frame")
-    splits = _dataset_splits(config.dataset)
+    recorded = collection_settings(config.dataset).get("tasks")
+    splits = recorded if isinstance(recorded, dict) else {}
     test = frozenset(t for t in tasks if splits.get(t) == "test")
     order = sorted(set(tasks), key=lambda t: (t in test, t))
     return Latents(np.concatenate(mus), np.asarray(tasks), np.asarray(contexts), order,
                    f"{Path(str(config.dataset)).name}, {config.variations} variation(s) per task",
                    test)
-
-
-def _dataset_splits(dataset: str) -> dict[str, str]:
-    """Task -> benchmark split, as ``craft collect`` records it (empty for other datasets)."""
-    from craft_data.hub import resolve_dataset
-
-    path = Path(resolve_dataset(dataset)) / "meta" / "craft_collection.json"
-    try:
-        tasks = json.loads(path.read_text()).get("tasks", {})
-    except (OSError, json.JSONDecodeError, AttributeError):
-        return {}
-    return tasks if isinstance(tasks, dict) else {}
 
 
 def rollout_latents(record: RunRecord, config: PlotConfig) -> Latents:
