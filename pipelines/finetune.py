@@ -65,7 +65,8 @@ BELIEFS = (*MODEL_TYPES, "none")
 BELIEF_MODES = ("frozen", "finetune", "scratch")
 # dtypes of the keys and values a belief step caches in rollouts (craft_model's
 # BeliefModel.start): bfloat16 about halves the cost of a CRAFT step on long contexts
-# (bench/belief_step.py), its beliefs within about 5e-3 of float32's
+# (bench/belief_step.py), its beliefs within about 2e-2 of float32's on a trained model
+# (bench/belief_kv_quant.py)
 KV_DTYPES = ("bfloat16", "float32")
 
 

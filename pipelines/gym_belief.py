@@ -29,9 +29,10 @@ class BeliefObservation(gym.ObservationWrapper):
 
     ``belief``: a :class:`BeliefModel` or what ``load_belief`` takes (a run directory, a
     checkpoint directory, a hub model id). ``kv_dtype``: the dtype of the cached keys and
-    values (default the model's; ``torch.bfloat16`` is faster on long contexts, within about
-    5e-3). The belief at the final observation of a meta-episode (the truncation, which a
-    library bootstraps from) has seen the whole meta-episode.
+    values (default the model's; ``torch.bfloat16`` is faster on long contexts, its beliefs
+    within about 2e-2 of float32's on a trained model). The belief at the final observation
+    of a meta-episode (the truncation, which a library bootstraps from) has seen the whole
+    meta-episode.
     """
 
     def __init__(self, env: gym.Env, belief: BeliefModel | str | os.PathLike,
