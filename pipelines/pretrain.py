@@ -55,7 +55,9 @@ from pipelines.tracking import open_tracker, require_wandb
 TRAINER_STATE = "trainer_state.pt"
 # Settings a resumed run must share with the run it continues (steps may grow).
 RESUME_IDENTITY = ("datasets", "belief", "batch_size", "context_len", "lr", "val_fraction",
-                   "seed", "state_key", "reward_key", "decode", "model", "recipe")
+                   "seed", "state_key", "reward_key", "decode", "model", "recipe", "relabel")
+# what runs from before a setting existed trained with: the paper's ELBO, no relabels
+RESUME_BEFORE = {"recipe": "paper", "relabel": False}
 # Named objectives, as belief config overrides applied before --decode and --model. "paper" is
 # the paper's ELBO (each model's own defaults); "goal" is the measured recipe whose latent holds
 # the hidden goal on held-out variations (docs/belief_recipe.md has the sweep behind it).
@@ -306,11 +308,7 @@ def restore(run: Path, config: PretrainConfig, device: torch.device, world_size:
     checkpoint = last_checkpoint(run)
     if checkpoint is None:
         raise ValueError(f"{run} has no checkpoint to resume from")
-    check_same_settings(run, config.to_json(), RESUME_IDENTITY)
-    trained_relabel = json.loads((run / "config.json").read_text()).get("relabel", False)
-    if trained_relabel != config.relabel:  # runs from before the flag trained without
-        raise ValueError(f"{run} was trained with other settings: relabel {trained_relabel!r} "
-                         f"(asked {config.relabel!r})")
+    check_same_settings(run, config.to_json(), RESUME_IDENTITY, RESUME_BEFORE)
     # --batch-size is per process: another process count would be another run
     trained_by = json.loads((run / "config.json").read_text()).get("world_size", 1)
     if trained_by != world_size:

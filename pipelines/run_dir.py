@@ -32,12 +32,17 @@ def refuse_existing(run: Path, resume: bool) -> None:
                          "another --out")
 
 
-def check_same_settings(run: Path, asked: dict, keys: tuple[str, ...]) -> None:
-    """Refuse to resume ``run`` with settings (``keys`` of its config.json) other than its own."""
-    saved = json.loads((Path(run) / "config.json").read_text())
-    differing = [k for k in keys if saved.get(k) != asked[k]]
+def check_same_settings(run: Path, asked: dict, keys: tuple[str, ...],
+                        before: dict | None = None) -> None:
+    """Refuse to resume ``run`` with settings (``keys`` of its config.json) other than its own.
+
+    ``before``: what a key that an older run's config.json lacks meant then (a setting added
+    since, e.g. ``relabel`` False)."""
+    config = json.loads((Path(run) / "config.json").read_text())
+    saved = {k: config.get(k, (before or {}).get(k)) for k in keys}
+    differing = [k for k in keys if saved[k] != asked[k]]
     if differing:
-        shown = ", ".join(f"{k} {saved.get(k)!r} (asked {asked[k]!r})" for k in differing)
+        shown = ", ".join(f"{k} {saved[k]!r} (asked {asked[k]!r})" for k in differing)
         raise ValueError(f"{run} was trained with other settings: {shown}")
 
 

@@ -17,7 +17,8 @@ from test_contexts import foreign_dataset
 from test_hub import place_in_hub_cache
 
 from craft_model import load_belief
-from pipelines.pretrain import PretrainConfig, pretrain
+from pipelines.pretrain import RESUME_BEFORE, RESUME_IDENTITY, PretrainConfig, pretrain
+from pipelines.run_dir import check_same_settings
 
 TINY = {"d_model": 32, "n_heads": 2, "ffn_dim": 64}
 
@@ -164,3 +165,14 @@ def test_probe_command_and_eval_probe(tmp_path):
     # default positions 1, 10, 100, ...: those beyond the 60-frame contexts are left out
     assert text.splitlines()[1].split() == ["metric", "p=1", "p=10"]
     assert "goal_r2_mean" in text
+
+
+def test_a_run_from_before_the_recipe_resumes_as_the_paper_elbo_it_was(tmp_path):
+    """Settings added since a run began (recipe, relabel) read as what they meant then."""
+    config = PretrainConfig(datasets=["d"], out=tmp_path, recipe="paper", decode="next")
+    old = {k: v for k, v in config.to_json().items() if k not in ("recipe", "relabel")}
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    check_same_settings(tmp_path, config.to_json(), RESUME_IDENTITY, RESUME_BEFORE)
+    new_default = PretrainConfig(datasets=["d"], out=tmp_path)
+    with pytest.raises(ValueError, match="recipe 'paper' \\(asked 'goal'\\)"):
+        check_same_settings(tmp_path, new_default.to_json(), RESUME_IDENTITY, RESUME_BEFORE)
