@@ -39,13 +39,13 @@ def collection_settings(dataset: str | Path) -> dict:
     return settings if isinstance(settings, dict) else {}
 
 
-def dataset_task_splits(dataset: str | Path, task_names: Iterable[str]) -> dict[str, list[str]]:
-    """Task -> the splits of its frames in ``dataset``, for the tasks it holds.
+def dataset_task_splits(settings: dict, task_names: Iterable[str]) -> dict[str, list[str]]:
+    """Task -> the splits of its frames in a dataset with these ``collection_settings``, for
+    the tasks it holds.
 
     A collection over ML1 with ``--split all`` holds both splits of its task; a dataset that
-    does not say gives "unknown".
+    does not say ({} settings) gives "unknown".
     """
-    settings = collection_settings(dataset)
     recorded = settings.get("tasks") if isinstance(settings.get("tasks"), dict) else {}
     ml1_all = settings.get("split") == "all" and not any(
         name.strip() in MULTI_TASK_BENCHMARKS for name in str(settings.get("benchmark")).split(","))
@@ -65,9 +65,9 @@ def pretraining_record(datasets: list[str], tasks_of: dict[str, Iterable[str]]) 
     tasks: dict[str, set[str]] = {}
     sources = []
     for dataset in datasets:
-        for name, splits in dataset_task_splits(dataset, tasks_of[dataset]).items():
-            tasks.setdefault(name, set()).update(splits)
         settings = collection_settings(dataset)
+        for name, splits in dataset_task_splits(settings, tasks_of[dataset]).items():
+            tasks.setdefault(name, set()).update(splits)
         sources.append({"dataset": str(dataset),
                         **{k: settings.get(k) for k in ("benchmark", "split", "variations")}})
     return {"tasks": {k: sorted(v) for k, v in sorted(tasks.items())}, "datasets": sources}

@@ -16,6 +16,7 @@ from pipelines.finetune import FinetuneConfig, finetune
 from pipelines.pretrain import PretrainConfig, pretrain
 from pipelines.seen_tasks import (
     check_held_out,
+    collection_settings,
     dataset_task_splits,
     pretraining_record,
     seen_test_tasks,
@@ -37,7 +38,10 @@ def test_record_of_a_collection_and_of_a_dataset_that_does_not_say(small_collect
     foreign = tmp_path / "foreign"  # the same frames without craft collect's settings
     shutil.copytree(small_collection, foreign)
     (foreign / "meta" / "craft_collection.json").unlink()
-    assert dataset_task_splits(foreign, ["reach-v3"]) == {"reach-v3": ["unknown"]}
+    assert dataset_task_splits(collection_settings(foreign), ["reach-v3"]) == {
+        "reach-v3": ["unknown"]}
+    ml1_all = {"benchmark": "reach-v3", "split": "all", "tasks": {"reach-v3": "test"}}
+    assert dataset_task_splits(ml1_all, ["reach-v3"]) == {"reach-v3": ["train", "test"]}
 
 
 def test_which_scored_test_tasks_count_as_seen():
