@@ -26,8 +26,15 @@ def wandb_offline(tmp_path, monkeypatch) -> Path:
 def wandb_records(directory: Path) -> list:
     """The records of the one offline run under ``directory``, read from its ``.wandb`` file:
     W&B's 7-byte header, then the LevelDB log format (32 KiB blocks of checksummed chunks),
-    each record a protobuf ``Record``. (W&B 0.31 ships no Python reader of its own files.)"""
+    each record a protobuf ``Record``. (W&B 0.31 ships no Python reader of its own files.)
+
+    Read once W&B's service has stopped: in one CI run a short run's history was not yet in
+    its file after ``finish`` had returned; ``teardown`` waits for the service to stop, and
+    with it to close the files it writes."""
+    import wandb
     from wandb.proto import wandb_internal_pb2
+
+    wandb.teardown()
 
     (path,) = directory.glob("wandb/offline-run-*/run-*.wandb")
     data = path.read_bytes()
