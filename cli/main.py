@@ -56,6 +56,19 @@ CONFIG_HELP = ("TOML file of these options (its [{0}] table, as in configs/paper
 UseWandb = Annotated[bool, typer.Option(
     "--wandb", help="Also log to Weights & Biases what TensorBoard gets, config.json as the "
                     "config (WANDB_PROJECT, WANDB_MODE=offline, ...; needs the extra tracking).")]
+# collect, pretrain, finetune, evaluate
+Quiet = Annotated[bool, typer.Option(help="No progress bar.")]
+# pretrain, probe, export-mcap: the dataset columns a belief reads
+StateKey = Annotated[str, typer.Option(help="Column holding the state.")]
+RewardKey = Annotated[str, typer.Option(help="Column holding the reward.")]
+# finetune, evaluate (pretrain's adds torchrun; export-mcap's runs only the belief, on cpu)
+Device = Annotated[str, typer.Option(help="auto, cpu or cuda[:N].")]
+BeliefKvDtype = Annotated[str, typer.Option(
+    help="bfloat16 or float32: the keys and values the belief step caches (bfloat16 about "
+         "halves a CRAFT step's cost on long contexts).")]
+# The defaults stay in the signatures, as literals: taking them from the config dataclasses
+# would import the pipelines (torch, MetaWorld: seconds) before every command, --help included.
+# tests/test_cli_defaults.py holds each equal to its dataclass field's.
 
 
 def given_options(ctx: typer.Context, config_file: Path | None, values: dict,
@@ -106,7 +119,7 @@ def collect(
         help="K: also record each step's reward under the goals of K other variations of its "
              "task and split (BOReL's reward relabelling; 0: off).")] = 0,
     config: Annotated[Path | None, typer.Option(help=CONFIG_HELP.format("collect"))] = None,
-    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+    quiet: Quiet = False,
 ) -> None:
     """Run MetaWorld's scripted policies and store action-free meta-episodes as LeRobot data."""
     from pipelines.collect import CollectConfig
@@ -203,9 +216,8 @@ def pretrain(
         help="Share of task variations held out for validation.")] = 0.1,
     seed: Annotated[int, typer.Option()] = 0,
     resume: Annotated[bool, typer.Option(help="Continue from the last checkpoint.")] = False,
-    state_key: Annotated[str, typer.Option(help="Column holding the state.")] =
-        "observation.state",
-    reward_key: Annotated[str, typer.Option(help="Column holding the reward.")] = "next.reward",
+    state_key: StateKey = "observation.state",
+    reward_key: RewardKey = "next.reward",
     decode: Annotated[str | None, typer.Option(
         help="next (the paper's ELBO) or all (also past and future rewards, as VariBAD); "
              "default: the model's own (all for varibad, next for the others).")] = None,
@@ -218,7 +230,7 @@ def pretrain(
         help="Belief config override KEY=VALUE (repeatable), e.g. d_model=128.")] = None,
     wandb: UseWandb = False,
     config: Annotated[Path | None, typer.Option(help=CONFIG_HELP.format("pretrain"))] = None,
-    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+    quiet: Quiet = False,
 ) -> None:
     """Pretrain a belief model offline on action-free LeRobot data (the ELBO of the paper)."""
     from pipelines.config_file import merge_options
@@ -251,9 +263,8 @@ def probe(
         help="A pretraining run or checkpoint directory, or a hub model id.")],
     dataset: Annotated[str, typer.Argument(help="A local dataset directory or hub repo id.")],
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
-    state_key: Annotated[str, typer.Option(help="Column holding the state.")] =
-        "observation.state",
-    reward_key: Annotated[str, typer.Option(help="Column holding the reward.")] = "next.reward",
+    state_key: StateKey = "observation.state",
+    reward_key: RewardKey = "next.reward",
     positions: Annotated[str, typer.Option(help="Context positions, comma-separated.")] =
         "1,10,100,500,1000",
     seed: Annotated[int, typer.Option()] = 0,
@@ -293,10 +304,8 @@ def finetune(
     backend: EnvBackend = "local",
     ray_address: RayAddress = None,
     seed: Annotated[int, typer.Option()] = 0,
-    device: Annotated[str, typer.Option(help="auto, cpu or cuda[:N].")] = "auto",
-    belief_kv_dtype: Annotated[str, typer.Option(
-        help="bfloat16 or float32: the keys and values the belief step caches (bfloat16 "
-             "about halves a CRAFT step's cost on long contexts).")] = "bfloat16",
+    device: Device = "auto",
+    belief_kv_dtype: BeliefKvDtype = "bfloat16",
     eval_every: Annotated[int, typer.Option(
         help="Updates between evaluations on train and test tasks (0: none).")] = 0,
     eval_variations: Annotated[int, typer.Option(
@@ -317,7 +326,7 @@ def finetune(
     wandb: UseWandb = False,
     config: Annotated[Path | None, typer.Option(help=CONFIG_HELP.format("finetune"))] = None,
     resume: Annotated[bool, typer.Option(help="Continue from the last checkpoint.")] = False,
-    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+    quiet: Quiet = False,
 ) -> None:
     """Meta-train a PPO agent on ML-10 meta-episodes with a belief (frozen, finetuned or
     from scratch); the belief never receives a policy gradient."""
@@ -430,13 +439,11 @@ def evaluate(
     step_groups: StepGroups = 1,
     backend: EnvBackend = "local",
     ray_address: RayAddress = None,
-    device: Annotated[str, typer.Option(help="auto, cpu or cuda[:N].")] = "auto",
-    belief_kv_dtype: Annotated[str, typer.Option(
-        help="bfloat16 or float32: the keys and values the belief step caches (bfloat16 "
-             "about halves a CRAFT step's cost on long contexts).")] = "bfloat16",
+    device: Device = "auto",
+    belief_kv_dtype: BeliefKvDtype = "bfloat16",
     wandb: UseWandb = False,
     config: Annotated[Path | None, typer.Option(help=CONFIG_HELP.format("evaluate"))] = None,
-    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+    quiet: Quiet = False,
 ) -> None:
     """Score a run (or a reference agent) per task and split: the paper's return and success
     tables, in REPORT_DIR/report.json and report.md."""
@@ -552,9 +559,8 @@ def export_mcap(
     belief: Annotated[str | None, typer.Option(
         help="Also write the belief's mean and std at each frame: a pretraining run, a "
         "checkpoint dir or a hub model id.")] = None,
-    state_key: Annotated[str, typer.Option(help="Column holding the state.")] =
-        "observation.state",
-    reward_key: Annotated[str, typer.Option(help="Column holding the reward.")] = "next.reward",
+    state_key: StateKey = "observation.state",
+    reward_key: RewardKey = "next.reward",
     device: Annotated[str, typer.Option(help="Where the belief runs: cpu or cuda[:N].")] = "cpu",
 ) -> None:
     """Export a dataset's episodes (and a belief along them) as MCAP, to scrub in Foxglove."""
