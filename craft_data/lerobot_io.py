@@ -1,37 +1,25 @@
 """Writing and reading LeRobot v3.0 datasets with lerobot's own code.
 
-Narrow accommodations of lerobot 0.6, each removable once upstream changes:
-
-- ``VIDEO_BACKEND``: lerobot probes torchcodec on dataset creation and prints a long traceback
-  where FFmpeg's libraries are missing; our datasets hold no video, so we name the pyav backend
-  and lerobot never probes.
-- ``fast_state_only_writes``, for datasets without image or video features only, and only on
-  lerobot 0.6.x (the version whose code was profiled):
-  ``save_episode`` runs ``embed_images`` (a row-by-row ``datasets.map``, ~90% of its time) even
-  when there is no image feature, where that map is the identity: we skip it. It also looks up
-  the task index of every frame in a pandas frame (~20% of what remains): we memoise the
-  lookup per dataset (a task's index never changes once given).
-  ``tests/test_lerobot_io.py`` checks that the files equal those of lerobot's unpatched writer
-  (but for the datasets cache fingerprint that the skipped map stamps into the metadata).
+What we do differently from lerobot's defaults (the video backend we name, the fast writer of
+state-only datasets, the silenced logs), with the lerobot versions each was written for, lives
+in :mod:`craft_data.lerobot_compat`.
 """
 
 from __future__ import annotations
 
-import contextlib
-import logging
-from collections.abc import Iterator
 from pathlib import Path
 
-import datasets
-import lerobot
-import lerobot.datasets.dataset_writer as _dataset_writer
 import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+# VIDEO_BACKEND and silence_lerobot_logging are re-exported (``as``): the pipelines and tests
+# import them from here.
+from craft_data.lerobot_compat import VIDEO_BACKEND as VIDEO_BACKEND
+from craft_data.lerobot_compat import fast_state_only_writes, video_backend
+from craft_data.lerobot_compat import silence_lerobot_logging as silence_lerobot_logging
+
 FPS = 80
 ROBOT_TYPE = "sawyer"
-VIDEO_BACKEND = "pyav"  # never used to decode (no video here); naming it avoids the probe
-IMAGE_DTYPES = ("image", "video")
 
 # Per-frame bookkeeping columns that describe where a frame sits in the collection.
 INDEX_COLUMNS = {
@@ -97,63 +85,23 @@ def recording_features(state_names: list[str], with_success: bool) -> dict:
     return features
 
 
-def has_visual_features(features: dict) -> bool:
-    return any(ft["dtype"] in IMAGE_DTYPES for ft in features.values())
-
-
-def fast_writes_apply(dataset: LeRobotDataset) -> bool:
-    return not has_visual_features(dataset.meta.features) and lerobot.__version__.startswith(
-        "0.6.")
-
-
-def _memoised_task_index(meta) -> None:
-    if getattr(meta, "_craft_task_index_memo", None) is not None:
-        return
-    lookup = meta.get_task_index
-    memo: dict[str, int] = {}
-
-    def get_task_index(task: str) -> int | None:
-        if task not in memo:
-            index = lookup(task)
-            if index is None:
-                return None  # not yet added: ask again next time
-            memo[task] = index
-        return memo[task]
-
-    meta.get_task_index = get_task_index
-    meta._craft_task_index_memo = memo
-
-
-@contextlib.contextmanager
-def fast_state_only_writes(dataset: LeRobotDataset) -> Iterator[None]:
-    """lerobot's writer without its no-op costs, for a dataset without images or videos."""
-    original = _dataset_writer.embed_images
-    if fast_writes_apply(dataset):
-        _dataset_writer.embed_images = lambda ep_dataset: ep_dataset
-        _memoised_task_index(dataset.meta)
-    try:
-        yield
-    finally:
-        _dataset_writer.embed_images = original
-
-
 def create_dataset(root: Path, repo_id: str, features: dict, fps: int = FPS,
                    robot_type: str | None = ROBOT_TYPE) -> LeRobotDataset:
     """A new empty dataset (``fps`` and ``robot_type``: MetaWorld's unless a recording's)."""
     return LeRobotDataset.create(
         repo_id, fps=fps, features=features, root=root, robot_type=robot_type,
-        use_videos=False, video_backend=VIDEO_BACKEND,
+        use_videos=False, video_backend=video_backend(),
     )
 
 
 def resume_dataset(root: Path, repo_id: str) -> LeRobotDataset:
-    return LeRobotDataset.resume(repo_id, root=root, video_backend=VIDEO_BACKEND)
+    return LeRobotDataset.resume(repo_id, root=root, video_backend=video_backend())
 
 
 def open_dataset(root: Path, repo_id: str | None = None) -> LeRobotDataset:
     """lerobot's reader on a local copy (no network)."""
     return LeRobotDataset(repo_id or f"local/{Path(root).name}", root=root,
-                          video_backend=VIDEO_BACKEND)
+                          video_backend=video_backend())
 
 
 def save_episode_arrays(
@@ -180,9 +128,3 @@ def save_episode_arrays(
         buffer[key] = values.reshape(n, *ft["shape"]).astype(ft["dtype"], copy=False)
     with fast_state_only_writes(dataset):
         dataset.save_episode(episode_data=buffer)
-
-
-def silence_lerobot_logging() -> None:
-    """lerobot and datasets report routine work; a CLI shows its own progress instead."""
-    logging.getLogger("lerobot").setLevel(logging.ERROR)
-    datasets.disable_progress_bars()

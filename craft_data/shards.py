@@ -26,18 +26,10 @@ import json
 import os
 import shutil
 import tempfile
-import types
 from collections.abc import Iterator
 from pathlib import Path
 
-import lerobot.datasets.aggregate as _aggregate
-import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
-from lerobot.datasets.compute_stats import aggregate_stats
-from lerobot.datasets.io_utils import write_stats, write_table_one_row_group_per_episode
-
-from craft_data.frames import data_files
+from craft_data.lerobot_compat import aggregate_as_the_writer_writes
 from craft_data.lerobot_io import create_dataset
 from craft_data.staging import STATE_DIR
 
@@ -173,17 +165,6 @@ def write_shard(root: Path, start: int, end: int, files: dict[str, bytes]) -> No
     os.rename(tmp, final)
 
 
-@contextlib.contextmanager
-def _quiet_aggregation() -> Iterator[None]:
-    """lerobot's aggregation draws tqdm bars on stderr; the CLI shows its own progress."""
-    original = _aggregate.tqdm
-    _aggregate.tqdm = types.SimpleNamespace(tqdm=lambda iterable, **_kwargs: iterable)
-    try:
-        yield
-    finally:
-        _aggregate.tqdm = original
-
-
 def merge_shards(root: Path, repo_id: str, total: int) -> None:
     """Aggregate the shards covering meta-episodes 0..total-1 into ``root`` and drop the
     collection state: from here on ``root`` is the finished dataset. Safe to re-run after a
@@ -198,10 +179,8 @@ def merge_shards(root: Path, repo_id: str, total: int) -> None:
         merging = root / MERGING_DIR
         shutil.rmtree(merging, ignore_errors=True)
         roots = [shard_path(root, s, e) for s, e in ranges]
-        with _quiet_aggregation():
-            _aggregate.aggregate_datasets([repo_id] * len(roots), repo_id, roots=roots,
-                                          aggr_root=merging)
-        _as_the_writer_writes(merging, like=data_files(roots[0])[0])
+        # lerobot's aggregation, its output cast and its stats recomputed as the writer's
+        aggregate_as_the_writer_writes(repo_id, roots, merging)
         os.rename(merging, merged)
     for path in sorted(merged.rglob("*")):
         if path.is_file():
@@ -213,28 +192,3 @@ def merge_shards(root: Path, repo_id: str, total: int) -> None:
     os.rename(state, done)  # atomic: from here on the collection reads as complete
     shutil.rmtree(done)
 
-
-def _as_the_writer_writes(root: Path, like: Path) -> None:
-    """Two accommodations of lerobot 0.6.1's aggregation, so that a sharded collection reads
-    exactly as one written episode by episode: its data files pass through pandas and hold
-    variable-size lists without the ``datasets`` schema of the writer's fixed-size ones (cast
-    back to ``like``'s schema: a shard's data file), and its ``meta/stats.json`` aggregates the
-    sources' stats as they are, so the index columns' stats are those of a single shard
-    (recomputed from the merged per-episode stats, which lerobot does shift, as the writer
-    aggregates them)."""
-    schema = pq.read_schema(like)
-    for path in data_files(root):
-        write_table_one_row_group_per_episode(pq.read_table(path).cast(schema), path)
-    episode_files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
-    episodes = pa.concat_tables(pq.read_table(p) for p in episode_files)
-    order = np.argsort(episodes.column("episode_index").to_numpy(), kind="stable")
-    columns = {name: episodes.column(name).to_pylist() for name in episodes.column_names
-               if name.startswith("stats/")}
-    per_episode = []
-    for row in order:
-        stats: dict[str, dict[str, np.ndarray]] = {}
-        for name, values in columns.items():
-            key, _, stat = name.removeprefix("stats/").rpartition("/")
-            stats.setdefault(key, {})[stat] = np.atleast_1d(np.asarray(values[row]))
-        per_episode.append(stats)
-    write_stats(aggregate_stats(per_episode), root)

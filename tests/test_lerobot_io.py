@@ -78,8 +78,10 @@ def test_fast_path_only_without_images(tmp_path):
     states_only = create_dataset(tmp_path / "st", "local/st", collection_features(39, 4, False))
     with fast_state_only_writes(states_only):
         assert dataset_writer.embed_images is not original
+        assert "get_task_index" in vars(states_only.meta)
+    # both are lerobot's own again after the block
     assert dataset_writer.embed_images is original
-    assert "get_task_index" in vars(states_only.meta)
+    assert "get_task_index" not in vars(states_only.meta)
 
 
 def test_pyarrow_columns_match_lerobots_reader(tmp_path):
