@@ -36,7 +36,7 @@ def plain_loop(tasks, episodes: int, max_steps: int) -> tuple[int, float]:
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS
     from metaworld.policies import ENV_POLICY_MAP
 
-    from craft_data.rollout import GOAL_SLICE
+    from craft_data.benchmarks import GOAL_SLICE
 
     start = time.perf_counter()
     frames = 0

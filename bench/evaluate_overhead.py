@@ -12,8 +12,8 @@ play whole meta-episodes in the workers. ``--per-step 1 2`` also times the path 
 (one round trip per step, in that many overlapping groups), on the same episodes. Neither side
 counts the building of the benchmark object; the plain side's time includes starting its
 processes.
-Goal (issue 5): evaluation wall time at most 1.3 x plain. The report of the evaluation is kept
-in ``--out`` (the issue's full scripted reference report).
+Goal: evaluation wall time at most 1.3 x plain. The report of the evaluation is kept in
+``--out`` (the full scripted reference report).
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ def plain_loop(tasks, variations: int, episodes: int, max_steps: int, seed: int
     from metaworld.policies import ENV_POLICY_MAP
 
     from craft_data.rollout import scripted_action
-    from pipelines.evaluate import meta_episode_seed
+    from pipelines.rl.scoring import meta_episode_seed
 
     start = time.perf_counter()
     frames, returns = 0, {}
@@ -70,7 +70,7 @@ def plain_loop(tasks, variations: int, episodes: int, max_steps: int, seed: int
 
 def parallel_plain_loops(tasks, variations: int, episodes: int, max_steps: int, seed: int,
                          processes: int) -> tuple[int, float, dict]:
-    from pipelines.evaluate import task_keys
+    from pipelines.rl.scoring import task_keys
 
     keyed = list(zip(task_keys(tasks), tasks, strict=True))
     shares = [keyed[i::processes] for i in range(processes)]
@@ -102,13 +102,10 @@ def main() -> None:
     args = parser.parse_args()
     from craft_data.benchmarks import load_benchmark
     from craft_data.vector_env import MetaVectorEnv
-    from pipelines.evaluate import (
-        EvaluateConfig,
-        ScriptedActor,
-        evaluate,
-        format_report,
-        play_all,
-    )
+    from pipelines.rl.evaluate import EvaluateConfig, evaluate
+    from pipelines.rl.report import format_report
+    from pipelines.rl.rollout import ScriptedActor
+    from pipelines.rl.scoring import play_all
 
     # built before either side is timed (metaworld's benchmark object takes about 8 s; the plain
     # loop gets it from the same cache)

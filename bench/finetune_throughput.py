@@ -46,7 +46,7 @@ import torch
 def ours(out: Path, belief: str, args, experience: bool = False,
          kv_dtype: str = "bfloat16", step_groups: int = 1, backend: str = "local") -> float:
     from craft_model import build_belief, save_belief
-    from pipelines.finetune import FinetuneConfig, finetune
+    from pipelines.rl.finetune import FinetuneConfig, finetune
 
     init, mode = None, "scratch"
     if belief != "none":
@@ -62,7 +62,8 @@ def ours(out: Path, belief: str, args, experience: bool = False,
         checkpoint_every=args.updates, show_progress=False))
     records = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     timed = records[1:]  # the first update warms up
-    seconds = sum(r["rollout_s"] + r["elbo_s"] + r["ppo_s"] + r["io_s"] for r in timed)
+    seconds = sum(r["rollout_s"] + r["elbo_s"] + r["ppo_s"] + r["io_s"] + r["checkpoint_s"]
+                  for r in timed)
     return (records[-1]["frames"] - records[0]["frames"]) / seconds
 
 
@@ -164,7 +165,7 @@ def belief_step_seconds(args) -> float:
     """Seconds per vector step of the frozen CRAFT belief alone over one meta-episode of
     ``num_envs`` rows (states drawn at random: the cost does not depend on the values)."""
     from craft_model import build_belief
-    from pipelines.finetune import BeliefTracker, torch_threads
+    from pipelines.rl.rollout import BeliefTracker, torch_threads
 
     T = args.episodes_per_meta * 500
     belief = build_belief("craft", state_dim=39, action_dim=4).eval()
@@ -173,7 +174,7 @@ def belief_step_seconds(args) -> float:
     rewards = rng.uniform(0, 10, (T, args.num_envs)).astype(np.float32)
     ends = np.zeros((T, args.num_envs), bool)
     ends[499::500] = True
-    no_action = torch.zeros(args.num_envs, 4)
+    no_action = np.zeros((args.num_envs, 4), np.float32)
     with torch_threads(1):
         tracker = BeliefTracker(belief, args.num_envs, torch.device("cpu"), torch.bfloat16)
         start = time.perf_counter()

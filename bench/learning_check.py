@@ -16,7 +16,7 @@ so a policy can find it only through the rewards. The script
    last ``--tail`` updates), per seed and averaged: return, success, final-episode return and
    R_f - mean R.
 
-Each step is skipped when its output already exists, so the script resumes. Goal (issue 4):
+Each step is skipped when its output already exists, so the script resumes. Goal:
 ``craft`` ends with a higher return and success than ``none``, and its final-episode return is
 above its mean episode return.
 """
@@ -56,7 +56,9 @@ def end_points(run: Path, tail: int) -> dict:
             for k in ("return", "success", "final_return", "final_success")}
     mean["final_minus_mean_return"] = mean["final_return"] - mean["return"]
     mean["frames"] = records[-1]["frames"]
-    mean["wall_s"] = sum(r["rollout_s"] + r["elbo_s"] + r["ppo_s"] + r["io_s"] for r in records)
+    # a run's compute and writes (checkpoint_s: runs from before it was recorded lack it)
+    mean["wall_s"] = sum(r["rollout_s"] + r["elbo_s"] + r["ppo_s"] + r["io_s"]
+                         + r.get("checkpoint_s", 0.0) for r in records)
     return mean
 
 

@@ -27,7 +27,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from craft_data.contexts import ContextData, load_contexts, sample_windows
-from pipelines.pretrain import resolve_device, to_tensors, train_step
+from pipelines.training import elbo_step, resolve_device, to_tensors
 
 D, HEADS, FFN = 256, 4, 512
 
@@ -106,7 +106,7 @@ def throughput(args, device: torch.device) -> tuple[float, float]:
 
     def craft_step():
         window = sample_windows(data, contexts, args.batch, args.context, rng)
-        train_step(belief, optimizer, to_tensors(window, device), device)
+        elbo_step(belief, optimizer, to_tensors(window, device), device)
 
     bare = BareStack().to(device)
     bare_opt = torch.optim.Adam(bare.parameters(), lr=1e-3)
@@ -138,7 +138,7 @@ def peak_memory(device: torch.device, context: int, batch: int) -> float:
     optimizer = torch.optim.Adam(belief.parameters(), lr=1e-3)
     window = sample_windows(data, np.arange(batch), batch, context, np.random.default_rng(0))
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    train_step(belief, optimizer, to_tensors(window, device), device)
+    elbo_step(belief, optimizer, to_tensors(window, device), device)
     if device.type == "cuda":
         return torch.cuda.max_memory_allocated() / 1e9
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, before / 1e6

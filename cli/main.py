@@ -330,8 +330,8 @@ def finetune(
 ) -> None:
     """Meta-train a PPO agent on ML-10 meta-episodes with a belief (frozen, finetuned or
     from scratch); the belief never receives a policy gradient."""
-    from pipelines.finetune import config_from
-    from pipelines.finetune import finetune as run_finetune
+    from pipelines.rl.finetune import config_from
+    from pipelines.rl.finetune import finetune as run_finetune
 
     values = dict(out=out, belief=belief, belief_init=belief_init, belief_mode=belief_mode,
                   benchmark=benchmark, variations=variations, frames=frames, num_envs=num_envs,
@@ -448,8 +448,8 @@ def evaluate(
     """Score a run (or a reference agent) per task and split: the paper's return and success
     tables, in REPORT_DIR/report.json and report.md."""
     from pipelines.config_file import merge_options
-    from pipelines.evaluate import EvaluateConfig
-    from pipelines.evaluate import evaluate as run_evaluate
+    from pipelines.rl.evaluate import EvaluateConfig
+    from pipelines.rl.evaluate import evaluate as run_evaluate
 
     if out is None:
         fail("evaluate needs --out REPORT_DIR")

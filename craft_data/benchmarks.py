@@ -19,6 +19,11 @@ VARIATIONS_PER_TASK = 50
 # ML1 draws its test variations apart from its train variations; with --split all they are
 # numbered after the train ones so that (task, variation_index) stays unique in a dataset.
 ML1_TEST_VARIATION_OFFSET = VARIATIONS_PER_TASK
+# MetaWorld's observations and actions, the same in every v3 task
+STATE_DIM = 39
+ACTION_DIM = 4
+GOAL_DIM = 3
+GOAL_SLICE = slice(36, 39)  # where an observation holds the goal: its last 3 dims
 
 
 def task_names() -> list[str]:

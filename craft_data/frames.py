@@ -1,7 +1,7 @@
 """Columns of a LeRobot v3.0 dataset read straight from its parquet files with pyarrow.
 
-lerobot's ``hf_dataset`` converts frame by frame (NOTES.md: ~1.95 s for 10k frames against
-~0.4 s here); training and reports need whole columns as contiguous arrays. Only the columns
+lerobot's ``hf_dataset`` converts frame by frame, where training and reports need whole
+columns as contiguous arrays. Only the columns
 asked for are read, so image and video columns are never decoded.
 """
 

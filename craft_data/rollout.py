@@ -26,11 +26,9 @@ import numpy as np
 from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 from metaworld.policies import ENV_POLICY_MAP
 
+from craft_data.benchmarks import ACTION_DIM, GOAL_SLICE, STATE_DIM
 from craft_data.staging import stage_meta_episode
 
-GOAL_SLICE = slice(36, 39)  # the last 3 of MetaWorld's 39 observation dims
-STATE_DIM = 39
-ACTION_DIM = 4
 POLICIES = ("scripted", "random")
 
 

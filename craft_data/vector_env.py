@@ -37,8 +37,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from craft_data.benchmarks import TaskVariations
-from craft_data.rollout import GOAL_SLICE, scripted_action
+from craft_data.benchmarks import GOAL_SLICE, TaskVariations
+from craft_data.rollout import scripted_action
 
 SEED_STREAM = 7  # keeps the environments' draws apart from the collection's
 

@@ -11,7 +11,13 @@ Pure torch; the data pipeline passes shapes and normalisation statistics in.
     save_belief(belief, "run/checkpoints/last"); belief = load_belief("run")
 """
 
-from craft_model.checkpoint import MODEL_TYPES, build_belief, load_belief, save_belief
+from craft_model.checkpoint import (
+    MODEL_TYPES,
+    build_belief,
+    load_belief,
+    needs_actions,
+    save_belief,
+)
 from craft_model.configuration_belief import BeliefConfig
 from craft_model.configuration_craft import CraftConfig
 from craft_model.configuration_gru import GRUConfig
@@ -35,5 +41,6 @@ __all__ = [
     "arrival_rewards",
     "build_belief",
     "load_belief",
+    "needs_actions",
     "save_belief",
 ]

@@ -53,6 +53,18 @@ MODEL_TYPES: dict[str, tuple[type[BeliefConfig], type[BeliefModel], dict]] = {
 }
 
 
+def needs_actions(model_type: str, fields: dict) -> bool:
+    """Whether ``build_belief(model_type, **fields)`` gives a model that ``needs_actions``,
+    told before it is built (a pipeline loads its data, and the statistics it is built with,
+    first)."""
+    if model_type not in MODEL_TYPES:
+        raise ValueError(f"unknown belief model type {model_type!r}; known: {list(MODEL_TYPES)}")
+    config_class, model_class, fixed = MODEL_TYPES[model_type]
+    defaults = {f.name: f.default for f in dataclasses.fields(config_class)}
+    decode_state = {**defaults, **fields, **fixed}["decode_state"]
+    return model_class.uses_actions or bool(decode_state)
+
+
 def _model_class(config: BeliefConfig) -> type[BeliefModel]:
     for config_class, model_class, _ in MODEL_TYPES.values():
         if type(config) is config_class:

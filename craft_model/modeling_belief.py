@@ -158,6 +158,12 @@ class BeliefModel(nn.Module):
         self.state_decoder = self.state_decoder_class(config) if config.decode_state else None
 
     @property
+    def needs_actions(self) -> bool:
+        """Whether its ELBO reads actions: as encoder input (``uses_actions``), or to decode
+        the next state (``decode_state``); where not, its data needs no action column."""
+        return self.uses_actions or self.config.decode_state
+
+    @property
     def model_type(self) -> str:
         raise NotImplementedError
 
@@ -388,8 +394,7 @@ class BeliefModel(nn.Module):
         out.update(resets=resets, valid=valid, target_mask=target_mask.bool())
         if out["arrival_rewards"] is None:
             out["arrival_rewards"] = arrival_rewards(out["next_rewards"], resets)
-        needs_actions = self.uses_actions or self.state_decoder is not None
-        if needs_actions:
+        if self.needs_actions:
             out["actions"] = self._check_actions(out["actions"], (B, T))
         return out
 

@@ -83,8 +83,14 @@ def init_ray(address: str | None = None):
     return ray
 
 
-def make_vector_env(tasks: list[TaskVariations], num_envs: int, workers: int,
-                    episodes_per_meta: int, max_steps: int = 500, seed: int = 0,
+def env_workers(workers: int, num_envs: int) -> int:
+    """Environment processes for ``--workers`` (0: one per core), never more than there are
+    environments."""
+    return min(workers or os.cpu_count() or 1, num_envs)
+
+
+def make_vector_env(tasks: list[TaskVariations], *, num_envs: int, workers: int,
+                    episodes_per_meta: int, max_steps: int, seed: int,
                     backend: str = "local", ray_address: str | None = None) -> MetaVectorEnv:
     """``MetaVectorEnv``'s environments in local worker processes, or in Ray actors (the same
     draws: environment k depends only on (seed, k))."""

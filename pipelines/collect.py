@@ -24,7 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from craft_data.benchmarks import (
+    ACTION_DIM,
     MULTI_TASK_BENCHMARKS,
+    STATE_DIM,
     VARIATIONS_PER_TASK,
     TaskVariations,
     load_benchmark,
@@ -44,9 +46,7 @@ from craft_data.lerobot_io import (
     silence_lerobot_logging,
 )
 from craft_data.rollout import (
-    ACTION_DIM,
     POLICIES,
-    STATE_DIM,
     MetaEpisodeSpec,
     relabel_draw,
     run_meta_episode,
@@ -64,6 +64,7 @@ from craft_data.shards import (
 )
 from craft_data.staging import load_staged
 from pipelines.cluster import check_backend, init_ray
+from pipelines.config_file import check_at_least
 from pipelines.output_lock import locks_output
 from pipelines.progress import FrameProgress
 
@@ -107,12 +108,9 @@ class CollectConfig:
         if not 1 <= self.variations <= VARIATIONS_PER_TASK:
             raise ValueError(f"--variations must be in 1..{VARIATIONS_PER_TASK}, "
                              f"got {self.variations}")
-        for name, value in (("--meta-episodes", self.meta_episodes),
-                            ("--episodes-per-meta", self.episodes_per_meta),
-                            ("--max-steps", self.max_steps), ("--workers", self.workers),
-                            ("--commit-every", self.commit_every_frames)):
-            if value < 1:
-                raise ValueError(f"{name} must be at least 1, got {value}")
+        check_at_least(self, ("meta_episodes", "episodes_per_meta", "max_steps", "workers",
+                              "commit_every_frames"),
+                       flags={"commit_every_frames": "--commit-every"})
         if not self.noise:
             raise ValueError("--noise needs at least one value")
         if any(x < 0 or not np.isfinite(x) for x in self.noise):

@@ -66,3 +66,14 @@ def merge_options(command: str, config_type: type, options: Mapping,
         return config_type(**merged)
     except TypeError as e:  # a required option missing, or an unknown key in a nested table
         raise ValueError(f"invalid {command} options: {e}") from None
+
+
+def check_at_least(config: object, names: tuple[str, ...], minimum: int = 1,
+                   flags: Mapping[str, str] | None = None) -> None:
+    """Refuse a field of ``config`` in ``names`` below ``minimum`` (None, "not set", passes),
+    naming its flag: ``--field-name``, or ``flags[name]`` where the flag is called otherwise."""
+    for name in names:
+        value = getattr(config, name)
+        if value is not None and value < minimum:
+            flag = (flags or {}).get(name, f"--{name.replace('_', '-')}")
+            raise ValueError(f"{flag} must be at least {minimum}, got {value}")

@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from pipelines.config_file import check_at_least
 from pipelines.run_groups import RunGroup, RunRecord, group_runs, load_runs
 from pipelines.seen_tasks import collection_settings
 
@@ -77,13 +78,8 @@ class PlotConfig:
         self.out = Path(self.out)
         if not self.runs:
             raise ValueError("give at least one run directory")
-        for name in ("variations", "workers", "smooth"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name} must be at least 1, got {getattr(self, name)}")
-        for name in ("episodes_per_meta", "max_steps"):
-            value = getattr(self, name)
-            if value is not None and value < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {value}")
+        check_at_least(self, ("variations", "workers", "smooth", "episodes_per_meta",
+                              "max_steps"))
         if self.out.exists() and not self.out.is_dir():
             raise ValueError(f"--out {self.out} exists and is not a directory")
 
@@ -243,7 +239,7 @@ def _has_belief(record: RunRecord) -> bool:
 
 
 def _has_policy(record: RunRecord) -> bool:
-    from pipelines.finetune import POLICY_WEIGHTS
+    from pipelines.rl.checkpoints import POLICY_WEIGHTS
     from pipelines.run_dir import last_checkpoint
 
     checkpoint = last_checkpoint(record.path)
@@ -307,7 +303,8 @@ def rollout_latents(record: RunRecord, config: PlotConfig) -> Latents:
     meta-episodes of each task of the run's benchmark, train and test split."""
     from craft_data.benchmarks import load_benchmark
     from craft_data.vector_env import MetaVectorEnv
-    from pipelines.finetune import load_policy, run_meta_episode, torch_threads
+    from pipelines.rl.checkpoints import load_policy
+    from pipelines.rl.rollout import PolicyActor, play, torch_threads
 
     cfg = record.config
     benchmark = cfg.get("benchmark", "ML10")
@@ -330,8 +327,7 @@ def rollout_latents(record: RunRecord, config: PlotConfig) -> Latents:
             with MetaVectorEnv([task], config.variations,
                                min(config.workers, config.variations), n_h, horizon,
                                config.seed) as venv, torch_threads(1), torch.no_grad():
-                rollout = run_meta_episode(venv, agent, belief, torch.device("cpu"),
-                                           deterministic=True)
+                rollout = play(venv, PolicyActor(agent, belief, torch.device("cpu")))
             for k in range(config.variations):
                 mu = rollout.beliefs[1:, k, :latent_dim].astype(np.float64)
                 mus.append(mu)

@@ -35,7 +35,15 @@ from craft_data.contexts import (
 )
 from craft_data.frames import read_tasks
 from craft_data.hub import resolve_dataset
-from craft_model import MODEL_TYPES, BeliefModel, build_belief, load_belief, save_belief
+from craft_model import (
+    MODEL_TYPES,
+    BeliefModel,
+    build_belief,
+    load_belief,
+    needs_actions,
+    save_belief,
+)
+from pipelines.config_file import check_at_least
 from pipelines.distributed import Ranks, weights_digest
 from pipelines.output_lock import locks_output
 from pipelines.probe import probe_beliefs
@@ -51,8 +59,8 @@ from pipelines.run_dir import (
 )
 from pipelines.seen_tasks import pretraining_record
 from pipelines.tracking import open_tracker, require_wandb
+from pipelines.training import TRAINER_STATE, elbo_step, resolve_device, to_tensors
 
-TRAINER_STATE = "trainer_state.pt"
 # Settings a resumed run must share with the run it continues (steps may grow).
 RESUME_IDENTITY = ("datasets", "belief", "batch_size", "context_len", "lr", "val_fraction",
                    "seed", "state_key", "reward_key", "decode", "model", "recipe", "relabel")
@@ -102,12 +110,9 @@ class PretrainConfig:
             raise ValueError("pretrain needs at least one DATASET")
         if self.belief not in MODEL_TYPES:
             raise ValueError(f"unknown --belief {self.belief!r}; valid: {', '.join(MODEL_TYPES)}")
-        for name in ("steps", "batch_size", "log_every", "checkpoint_every", "val_windows"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be at least 1, "
-                                 f"got {getattr(self, name)}")
-        if self.context_len is not None and self.context_len < 2:
-            raise ValueError(f"--context-len must be at least 2, got {self.context_len}")
+        check_at_least(self, ("steps", "batch_size", "log_every", "checkpoint_every",
+                              "val_windows"))
+        check_at_least(self, ("context_len",), 2)
         if not self.lr > 0:
             raise ValueError(f"--lr must be positive, got {self.lr}")
         if not 0 <= self.val_fraction < 1:
@@ -127,36 +132,7 @@ class PretrainConfig:
         return d
 
 
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        device = torch.device(name)
-    except RuntimeError as e:
-        raise ValueError(f"unknown --device {name!r}: {e}") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"--device {name}: CUDA is not available here")
-    return device
-
-
 # -- data ----------------------------------------------------------------------------------------
-
-def to_tensors(batch: Batch, device: torch.device) -> dict[str, torch.Tensor]:
-    """A numpy window batch as the belief's ``elbo`` input, on ``device``."""
-    tensors = {
-        "states": torch.from_numpy(batch.states), "next_rewards":
-        torch.from_numpy(batch.next_rewards.astype(np.float32, copy=False)),
-        "resets": torch.from_numpy(batch.resets), "valid": torch.from_numpy(batch.valid),
-        "target_mask": torch.from_numpy(batch.target_mask),
-    }
-    if batch.actions is not None:
-        tensors["actions"] = torch.from_numpy(batch.actions)
-    return {k: v.to(device, non_blocking=True) for k, v in tensors.items()}
-
-
-def needs_actions(belief_name: str) -> bool:
-    return belief_name in ("craft-sd", "varibad")
-
 
 @dataclass
 class PretrainData:
@@ -181,7 +157,8 @@ class PretrainData:
 
 def prepare_data(config: PretrainConfig) -> PretrainData:
     data = load_contexts(config.datasets, config.state_key, config.reward_key,
-                         with_actions=needs_actions(config.belief), with_goals=True,
+                         with_actions=needs_actions(config.belief, model_overrides(config)),
+                         with_goals=True,
                          with_relabels=config.relabel)
     train, val = data.split_by_group(config.val_fraction, config.seed)
     if len(train) == 0:
@@ -203,14 +180,19 @@ def training_record(datasets: list[str]) -> dict:
 
 # -- model ---------------------------------------------------------------------------------------
 
+def model_overrides(config: PretrainConfig) -> dict:
+    """The belief config fields this run sets: its recipe's, then ``--decode``, then
+    ``--model``."""
+    return {**RECIPES[config.recipe],
+            **({} if config.decode is None else {"decode": config.decode}), **config.model}
+
+
 def build_model(config: PretrainConfig, prepared: PretrainData) -> BeliefModel:
     data, norm = prepared.data, prepared.norm
-    overrides = {**RECIPES[config.recipe],
-                 **({} if config.decode is None else {"decode": config.decode}), **config.model}
     belief = build_belief(config.belief, state_dim=data.state_dim,
                           action_dim=data.action_dim or 0, state_mean=norm.state_mean,
                           state_std=norm.state_std, reward_mean=norm.reward_mean,
-                          reward_std=norm.reward_std, **overrides)
+                          reward_std=norm.reward_std, **model_overrides(config))
     limit = belief.config.max_context_len
     if prepared.context_len > limit:
         raise ValueError(f"contexts of {prepared.context_len} tokens are longer than the "
@@ -230,20 +212,6 @@ class ElboObjective(nn.Module):
 
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         return self.belief.elbo(batch)
-
-
-def train_step(belief: BeliefModel, optimizer: torch.optim.Optimizer,
-               batch: dict[str, torch.Tensor], device: torch.device,
-               objective: nn.Module | None = None) -> dict[str, float]:
-    """One ELBO update; bf16 autocast on CUDA. ``objective`` computes the losses (an
-    :class:`ElboObjective` in DistributedDataParallel); default ``belief.elbo``."""
-    belief.train()
-    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
-        losses = (objective or belief.elbo)(batch)
-    optimizer.zero_grad(set_to_none=True)
-    losses["loss"].backward()
-    optimizer.step()
-    return {k: float(v.detach()) for k, v in losses.items()}
 
 
 @torch.no_grad()
@@ -380,8 +348,8 @@ def _pretrain(config: PretrainConfig, ranks: Ranks, device: torch.device) -> Pat
                       "pretrain") as bar:
         for step in range(start_step + 1, config.steps + 1):
             window = prepared.train_windows(config.batch_size, rng)
-            losses = train_step(belief, optimizer, to_tensors(window, device), device,
-                                objective)
+            losses = elbo_step(belief, optimizer, to_tensors(window, device), device,
+                               objective)
             tokens += int(window.valid.sum())
             if step % config.log_every == 0 or step == config.steps:
                 elapsed = time.perf_counter() - tick

@@ -44,14 +44,15 @@ def run_craft(*args: str, check: bool = True, **kwargs) -> subprocess.CompletedP
 
 
 @contextlib.contextmanager
-def collect_killed_when(out: Path, flags: list[str], ready: Callable[[Path], bool],
-                        timeout_s: float = 120.0) -> Iterator[None]:
-    """``craft collect OUT FLAGS`` in a fresh process, killed with SIGKILL (the main process
-    only: its workers are orphaned, as after a real kill) once ``ready(out)``; the body runs
-    after the kill (a ``--resume``, say), then any orphaned worker is killed too."""
-    proc = subprocess.Popen([sys.executable, "-m", "cli.main", "collect", str(out), *flags],
-                            cwd=REPO, start_new_session=True, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
+def craft_killed_when(args: list, out: Path, ready: Callable[[Path], bool],
+                      timeout_s: float = 120.0) -> Iterator[None]:
+    """``craft ARGS`` in a fresh process, killed with SIGKILL (the main process only: its
+    workers are orphaned, as after a real kill) once ``ready(out)``, and failing if it ended
+    before (a kill that never landed tests nothing); the body runs after the kill (a
+    ``--resume``, say), then any orphaned worker is killed too."""
+    proc = subprocess.Popen([sys.executable, "-m", "cli.main", *map(str, args)], cwd=REPO,
+                            start_new_session=True, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, env={**os.environ, "OMP_NUM_THREADS": "1"})
     try:
         deadline = time.monotonic() + timeout_s
         while not ready(out):

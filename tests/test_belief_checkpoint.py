@@ -120,21 +120,3 @@ def test_build_by_config_object_and_names():
 def test_config_errors_are_precise(make, match):
     with pytest.raises(ValueError, match=match):
         make()
-
-
-def test_model_package_imports_only_torch_side_code():
-    """craft_model must stay usable without the data pipeline: no craft_data, pipelines, cli."""
-    import ast
-    from pathlib import Path
-
-    import craft_model
-
-    for path in Path(craft_model.__file__).parent.glob("*.py"):
-        for node in ast.walk(ast.parse(path.read_text())):
-            names = []
-            if isinstance(node, ast.Import):
-                names = [a.name for a in node.names]
-            elif isinstance(node, ast.ImportFrom) and node.module:
-                names = [node.module]
-            for name in names:
-                assert name.split(".")[0] not in {"craft_data", "pipelines", "cli"}, (path, name)

@@ -20,14 +20,14 @@ import typer.main
 from cli.main import app, parse_floats
 from pipelines.collect import CollectConfig
 from pipelines.compare import compare_runs
-from pipelines.evaluate import EvaluateConfig
-from pipelines.finetune import FinetuneConfig
 from pipelines.info import dataset_info
 from pipelines.mcap import ExportConfig, ImportConfig
 from pipelines.plots import PlotConfig
 from pipelines.pretrain import PretrainConfig
 from pipelines.probe import probe_run
 from pipelines.push import PushConfig
+from pipelines.rl.evaluate import EvaluateConfig
+from pipelines.rl.finetune import FinetuneConfig
 
 NO_DEFAULT = object()
 

@@ -10,10 +10,10 @@ from typer.testing import CliRunner
 from cli.main import app
 from pipelines.collect import CollectConfig
 from pipelines.config_file import load_section, merge_options
-from pipelines.evaluate import EvaluateConfig
-from pipelines.finetune import config_from
-from pipelines.ppo import PPOConfig
 from pipelines.pretrain import PretrainConfig
+from pipelines.rl.evaluate import EvaluateConfig
+from pipelines.rl.finetune import config_from
+from pipelines.rl.ppo import PPOConfig
 
 PAPER = Path(__file__).resolve().parents[1] / "configs" / "paper_ml10.toml"
 runner = CliRunner()

@@ -13,23 +13,13 @@ from conftest import invoke_craft, tiny_sizes
 from craft_data.benchmarks import load_benchmark
 from craft_data.vector_env import Assignment, MetaVectorEnv
 from craft_model import build_belief, save_belief
-from pipelines.evaluate import (
-    METRICS,
-    EvaluateConfig,
-    MetaEpisodeResult,
-    OfficialAdapter,
-    OfficialScale,
-    PolicyActor,
-    RandomActor,
-    ScriptedActor,
-    evaluate,
-    format_report,
-    load_policy,
-    meta_episode_seed,
-    play,
-    summarize,
-)
-from pipelines.finetune import FinetuneConfig, finetune
+from pipelines.rl.checkpoints import load_policy
+from pipelines.rl.evaluate import EvaluateConfig, evaluate
+from pipelines.rl.finetune import FinetuneConfig, finetune
+from pipelines.rl.official import OfficialAdapter, OfficialScale
+from pipelines.rl.report import format_report
+from pipelines.rl.rollout import PolicyActor, RandomActor, ScriptedActor, play
+from pipelines.rl.scoring import METRICS, MetaEpisodeResult, meta_episode_seed, summarize
 
 CPU = torch.device("cpu")
 # reach-v3 with --split all: one train and one test "task" (ML1's test variations)
@@ -235,7 +225,7 @@ class RecordingAdapter(OfficialAdapter):
         start = bool(self.episode_starts[0])
         actions = super()._act(observations)
         self.frames.append((observations[0, :39].astype(np.float32), start,
-                            float(observations[0, 43]), self.actor.last_belief[0].copy()))
+                            float(observations[0, 43]), self.decision.belief[0].copy()))
         return actions
 
 

@@ -3,30 +3,20 @@
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
-import sys
 import time
 
 import numpy as np
 import pytest
 import torch
-from conftest import REPO, invoke_craft, tiny_sizes
+from conftest import REPO, craft_killed_when, invoke_craft, tiny_sizes
 from safetensors.torch import load_file
 
 from craft_data.benchmarks import load_benchmark
 from craft_data.vector_env import MetaVectorEnv
 from craft_model import build_belief, load_belief, save_belief
-from pipelines.finetune import (
-    FinetuneConfig,
-    build_agent,
-    config_from,
-    finetune,
-    ppo_step,
-    run_meta_episode,
-)
-from pipelines.ppo import PPOConfig, ReturnScaler
+from pipelines.rl.finetune import FinetuneConfig, build_agent, config_from, finetune
+from pipelines.rl.ppo import PPOConfig, ReturnScaler, ppo_step
+from pipelines.rl.rollout import PolicyActor, play
 
 CPU = torch.device("cpu")
 # 2 envs x 2 episodes x 12 steps = 48 frames per update
@@ -50,8 +40,9 @@ def test_belief_context_spans_the_meta_episode_and_is_cleared_after(reach_tasks,
     agent = build_agent(belief)
     with MetaVectorEnv(reach_tasks, num_envs=3, workers=2, episodes_per_meta=3,
                        max_steps=8) as venv:
-        first = run_meta_episode(venv, agent, belief, CPU, step_groups=step_groups)
-        second = run_meta_episode(venv, agent, belief, CPU, step_groups=step_groups)
+        actor = PolicyActor(agent, belief, CPU, sample=True)
+        first = play(venv, actor, step_groups=step_groups)
+        second = play(venv, actor, step_groups=step_groups)
     T = 24
     resets = torch.zeros(3, T, dtype=torch.bool)
     resets[:, ::8] = True
@@ -76,11 +67,10 @@ def test_groups_stepped_apart_roll_out_what_lockstep_does(reach_tasks):
     for groups in (1, 2):
         with MetaVectorEnv(reach_tasks, num_envs=4, workers=2, episodes_per_meta=2,
                            max_steps=6, seed=1) as venv:
-            rollouts.append(run_meta_episode(venv, agent, belief, CPU, deterministic=True,
-                                             step_groups=groups))
+            rollouts.append(play(venv, PolicyActor(agent, belief, CPU), step_groups=groups))
     lockstep, piped = rollouts
     for name in ("states", "goals", "rewards", "success", "episode_end", "bootstrap_value",
-                 "beliefs", "actions", "values"):
+                 "beliefs", "actions", "executed", "values"):
         np.testing.assert_allclose(getattr(piped, name), getattr(lockstep, name), atol=1e-5,
                                    err_msg=name)
     assert piped.tasks == lockstep.tasks
@@ -91,7 +81,7 @@ def test_no_ppo_gradient_reaches_the_belief(reach_tasks):
     agent = build_agent(belief)
     with MetaVectorEnv(reach_tasks, num_envs=2, workers=1, episodes_per_meta=2,
                        max_steps=6) as venv:
-        rollout = run_meta_episode(venv, agent, belief, CPU)
+        rollout = play(venv, PolicyActor(agent, belief, CPU, sample=True))
     # even beliefs computed with gradients on (infer, not step) must not carry PPO's back
     states = torch.from_numpy(rollout.states).transpose(0, 1)
     resets = torch.zeros(2, 12, dtype=torch.bool)
@@ -101,7 +91,7 @@ def test_no_ppo_gradient_reaches_the_belief(reach_tasks):
     beliefs = torch.cat([mu, std], -1).transpose(0, 1).reshape(24, -1)
     before = {k: v.clone() for k, v in belief.state_dict().items()}
     optimizer = torch.optim.Adam(agent.parameters(), lr=1e-3)
-    from pipelines.ppo import ppo_update
+    from pipelines.rl.ppo import ppo_update
 
     losses = ppo_update(agent, optimizer, PPOConfig(num_minibatches=2),
                         torch.from_numpy(rollout.states).reshape(24, -1), beliefs,
@@ -163,17 +153,11 @@ def test_tiny_run_writes_everything_and_a_killed_run_resumes_exactly(tmp_path):
     assert invoke_craft("finetune", "--out", whole, *args).exit_code == 0
 
     killed = tmp_path / "killed"
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "cli.main", "finetune", "--out", killed,
-                             *args], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while not (killed / "checkpoints" / "last").exists() and time.time() < deadline:
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert (killed / "checkpoints" / "last").exists()
-    result = invoke_craft("finetune", "--out", killed, *args, "--resume")
+    # killed once its first checkpoint is there, before it finishes (else it fails)
+    with craft_killed_when(["finetune", "--out", killed, *args], killed,
+                           lambda o: (o / "checkpoints" / "last").exists()):
+        assert not (killed / "checkpoints" / "step-0000003").exists()  # it did not finish
+        result = invoke_craft("finetune", "--out", killed, *args, "--resume")
     assert result.exit_code == 0, result.output
 
     a, b = read_metrics(whole), read_metrics(killed)
@@ -268,25 +252,29 @@ def test_return_scaler_by_hand():
 
 def test_experience_rolls_back_to_what_the_checkpoint_saw(tmp_path):
     """A kill between the experience commit and the checkpoint: resume drops the extra data."""
-    from pipelines.finetune import Experience, Rollout
+    from pipelines.rl.experience import Experience
+    from pipelines.rl.finetune import experience_settings
+    from pipelines.rl.rollout import Rollout, executed_action
 
     config = FinetuneConfig(out=tmp_path / "run", belief="none", frames=48, **TINY)
     T, N = 24, 2
     rng = np.random.default_rng(0)
+    actions = rng.normal(size=(T, N, 4)).astype(np.float32)
     rollout = Rollout(
         states=rng.normal(size=(T, N, 39)).astype(np.float32),
-        goals=np.ones((T, N, 3), np.float32), beliefs=None,
-        actions=rng.normal(size=(T, N, 4)).astype(np.float32),
-        logprobs=np.zeros((T, N), np.float32), values=np.zeros((T, N), np.float32),
+        goals=np.ones((T, N, 3), np.float32),
         rewards=rng.random((T, N)).astype(np.float32), success=np.zeros((T, N), bool),
-        episode_end=np.zeros((T, N), bool), bootstrap_value=np.zeros(N, np.float32),
-        tasks=["reach-v3"] * N, variations=np.arange(N))
-    experience = Experience.open(config.out, config, 0)
+        episode_end=np.zeros((T, N), bool), tasks=["reach-v3"] * N, variations=np.arange(N),
+        actions=actions, executed=executed_action(actions),
+        logprobs=np.zeros((T, N), np.float32), values=np.zeros((T, N), np.float32),
+        bootstrap_value=np.zeros(N, np.float32))
+    settings = experience_settings(config)
+    experience = Experience.open(config.out, settings, 0)
     experience.append(rollout, 2)
     assert experience.commit(final=False) == 2  # checkpoint 1 records 2
     experience.append(rollout, 2)
     assert experience.commit(final=False) == 4  # ... killed before checkpoint 2
-    resumed = Experience.open(config.out, config, 2)
+    resumed = Experience.open(config.out, settings, 2)
     assert resumed.store.written == 2
     resumed.append(rollout, 2)
     assert resumed.commit(final=True) == 4

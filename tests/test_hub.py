@@ -84,7 +84,7 @@ def test_belief_model_id_loads_offline_from_the_hub_cache(tmp_path, offline_hub)
     from conftest import tiny_sizes
 
     from craft_model.checkpoint import resolve_model
-    from pipelines.finetune import FinetuneConfig, prepare_belief
+    from pipelines.rl.finetune import FinetuneConfig, prepare_belief
 
     saved = tiny_craft(tmp_path)
     snapshot = place_model_in_hub_cache(saved, offline_hub, "someone/craft-reach")

@@ -175,7 +175,7 @@ def test_belief_figures_from_a_dataset(runs, small_collection, tmp_path):
 
 
 def test_belief_figures_from_rollouts_of_a_finetune_run(tmp_path):
-    from pipelines.finetune import FinetuneConfig, finetune
+    from pipelines.rl.finetune import FinetuneConfig, finetune
 
     run = finetune(FinetuneConfig(
         out=tmp_path / "ft", belief="craft", belief_mode="scratch", benchmark="reach-v3",

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from pipelines.ppo import PPOConfig, generalized_advantages, ppo_losses
+from pipelines.rl.ppo import PPOConfig, generalized_advantages, ppo_losses
 
 
 def test_gae_bootstraps_truncation_and_stops_at_it():

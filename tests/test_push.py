@@ -101,7 +101,7 @@ def test_an_older_checkpoint_goes_up_without_the_runs_figures(pretrain_run):
 
 
 def test_a_finetune_run_sends_its_belief_only(pretrain_run, tmp_path):
-    from pipelines.finetune import FinetuneConfig, finetune
+    from pipelines.rl.finetune import FinetuneConfig, finetune
 
     run = finetune(FinetuneConfig(
         out=tmp_path / "ft", belief="craft", belief_init=str(pretrain_run), belief_mode="frozen",

@@ -215,9 +215,9 @@ def test_a_killed_driver_resumes_with_the_shards_it_had(ray_address, reference, 
 
 def test_finished_shards_are_merged_on_resume_and_not_run_again(reference, tmp_path):
     """Shards of any boundaries, all finished before a kill: --resume only merges them."""
+    from craft_data.benchmarks import ACTION_DIM, STATE_DIM
     from craft_data.collection_store import SETTINGS_FILE
     from craft_data.lerobot_io import collection_features
-    from craft_data.rollout import ACTION_DIM, STATE_DIM
     from craft_data.shards import create_sharded, write_shard
     from pipelines.collect import (
         collect_shard,
@@ -293,8 +293,8 @@ def test_ray_environment_actors_give_the_local_numbers(ray_address, tasks):
 
 
 def test_evaluate_and_finetune_on_ray_match_local(ray_address, tmp_path):
-    from pipelines.evaluate import EvaluateConfig, evaluate
-    from pipelines.finetune import FinetuneConfig, finetune
+    from pipelines.rl.evaluate import EvaluateConfig, evaluate
+    from pipelines.rl.finetune import FinetuneConfig, finetune
 
     reports = {}
     for backend in ("local", "ray"):

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
-from conftest import collect_killed_when, run_craft
+from conftest import craft_killed_when, run_craft
 
 from pipelines.collect import CollectConfig, collect
 
@@ -63,7 +63,8 @@ KILL_POINTS = {
 @pytest.mark.parametrize("point", list(KILL_POINTS))
 def test_kill_then_resume_gives_the_uninterrupted_dataset(tmp_path, reference, point):
     out = tmp_path / "ds"
-    with collect_killed_when(out, FLAGS, lambda o: o.exists() and KILL_POINTS[point](o)):
+    with craft_killed_when(["collect", out, *FLAGS], out,
+                           lambda o: o.exists() and KILL_POINTS[point](o)):
         info = run_craft("info", out)
         assert "collection incomplete" in info.stdout
         assert "--resume" in info.stdout and "reach-v3" in info.stdout

@@ -12,8 +12,8 @@ from conftest import invoke_craft, tiny_sizes
 
 from craft_data.benchmarks import TaskVariations
 from craft_model import build_belief, load_belief, save_belief
-from pipelines.finetune import FinetuneConfig, finetune
 from pipelines.pretrain import PretrainConfig, pretrain
+from pipelines.rl.finetune import FinetuneConfig, finetune
 from pipelines.seen_tasks import (
     check_held_out,
     collection_settings,

@@ -103,8 +103,8 @@ def test_pretrain_logs_to_wandb_what_tensorboard_gets(small_collection, tmp_path
 
 
 def test_finetune_and_evaluate_log_to_wandb(tmp_path, wandb_offline):
-    from pipelines.evaluate import EvaluateConfig, evaluate
-    from pipelines.finetune import FinetuneConfig, finetune
+    from pipelines.rl.evaluate import EvaluateConfig, evaluate
+    from pipelines.rl.finetune import FinetuneConfig, finetune
 
     run = finetune(FinetuneConfig(out=tmp_path / "ft", belief="none", benchmark="reach-v3",
                                   frames=20, num_envs=1, episodes_per_meta=1, max_steps=10,

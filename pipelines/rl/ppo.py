@@ -10,10 +10,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
 from craft_model.modeling_policy import ActorCritic, RunningNorm
+from pipelines.rl.rollout import Rollout
 
 
 @dataclass
@@ -134,3 +136,29 @@ def ppo_update(agent: ActorCritic, optimizer: torch.optim.Optimizer, config: PPO
                 totals[k] = totals.get(k, 0.0) + float(v.detach())
             count += 1
     return {k: v / count for k, v in totals.items()}
+
+
+def ppo_step(agent: ActorCritic, optimizer: torch.optim.Optimizer, rollout: Rollout,
+             scaler: ReturnScaler | None, config: PPOConfig, device: torch.device,
+             generator: torch.Generator) -> dict[str, float]:
+    """One PPO update on a learner's meta-episode: GAE over it (truncated at its end, episode
+    ends inside neither terminal nor truncations), then the clipped PPO epochs."""
+    def tensor(x: np.ndarray) -> Tensor:
+        return torch.from_numpy(x).to(device)
+
+    rewards = tensor(rollout.rewards)
+    if scaler is not None:
+        rewards = scaler(rewards)
+    values = tensor(rollout.values)
+    next_values = torch.cat([values[1:], tensor(rollout.bootstrap_value)[None]])
+    truncated = torch.zeros_like(rewards, dtype=torch.bool)
+    truncated[-1] = True
+    advantages, returns = generalized_advantages(
+        rewards, values, next_values, torch.zeros_like(truncated), truncated,
+        config.gamma, config.gae_lambda)
+    T, N = rewards.shape
+    beliefs = None if rollout.beliefs is None else tensor(rollout.beliefs).reshape(T * N, -1)
+    return ppo_update(agent, optimizer, config, tensor(rollout.states).reshape(T * N, -1),
+                      beliefs, tensor(rollout.actions).reshape(T * N, -1),
+                      tensor(rollout.logprobs).reshape(-1), advantages.reshape(-1),
+                      returns.reshape(-1), generator)

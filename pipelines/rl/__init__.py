@@ -1,0 +1,9 @@
+"""Online meta-RL: rolling a policy out, PPO, ``craft finetune`` and ``craft evaluate``.
+
+    rollout      play(venv, actor): one meta-episode per environment, the one way to act
+    ppo          PPO's pieces (GAE with truncation, the clipped update, the return scaler)
+    belief_updates   the belief's own online ELBO updates and their replay buffer
+    finetune     the training command; checkpoints and experience its plumbing
+    scoring      the paper's per-task figures of played meta-episodes
+    evaluate     the evaluation command; official (metaworld's own) and report (report.md)
+"""
