@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from craft_data.features import REWARD
 from craft_data.lerobot_io import create_dataset, resume_dataset, save_episode_arrays
 from craft_data.shards import is_sharded, sharded_meta_episodes
 from craft_data.staging import STATE_DIR, staged_indices, staging_dir, staging_path
@@ -212,7 +213,7 @@ class CollectionStore:
                                   f"({self.written} is next)")
         for columns in episodes:
             save_episode_arrays(self.dataset, task, columns)
-            self._frames_since_commit += len(columns["next.reward"])
+            self._frames_since_commit += len(columns[REWARD])
         self.written = index + 1
         if final:
             self.complete()

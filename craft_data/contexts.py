@@ -22,16 +22,21 @@ from pathlib import Path
 
 import numpy as np
 
+from craft_data.features import (
+    ACTION,
+    DONE,
+    META_EPISODE_INDEX,
+    OBS_GOAL,
+    OBS_GOAL_RELABEL,
+    OBS_STATE,
+    REWARD,
+    REWARD_RELABEL,
+    VARIATION_INDEX,
+    VARIATION_INDEX_RELABEL,
+)
 from craft_data.frames import read_columns, read_info, read_tasks
 from craft_data.hub import resolve_dataset
 
-DEFAULT_STATE_KEY = "observation.state"
-DEFAULT_REWARD_KEY = "next.reward"
-ACTION_KEY = "action"
-GOAL_KEY = "observation.goal"
-RELABEL_REWARD_KEY = "next.reward_relabel"
-RELABEL_GOAL_KEY = "observation.goal_relabel"
-RELABEL_VARIATION_KEY = "variation_index_relabel"
 # a relabelled view whose goal's variation has no context of its own in the data: it can be
 # in no validation split, so it is never held out
 UNSEEN_GROUP = -2
@@ -171,8 +176,8 @@ def _check_finite(name: str, values: np.ndarray, episode_index: np.ndarray, sour
 
 def load_contexts(
     datasets: list[str | Path],
-    state_key: str = DEFAULT_STATE_KEY,
-    reward_key: str = DEFAULT_REWARD_KEY,
+    state_key: str = OBS_STATE,
+    reward_key: str = REWARD,
     with_actions: bool = False,
     with_goals: bool = False,
     with_relabels: bool = False,
@@ -184,9 +189,9 @@ def load_contexts(
     ``with_relabels`` requires the relabel columns of ``craft collect --relabel`` in every
     dataset and reads them as relabelled views (datasets with fewer relabels are padded).
     """
-    if with_relabels and reward_key != DEFAULT_REWARD_KEY:
-        raise ValueError(f"relabelled rewards are those of {DEFAULT_REWARD_KEY!r}; they cannot "
-                         f"go with the reward column {reward_key!r}")
+    if with_relabels and reward_key != REWARD:
+        raise ValueError(f"relabelled rewards are those of {REWARD!r}; they cannot go with "
+                         f"the reward column {reward_key!r}")
     parts = []
     group_offset = 0
     for name in datasets:
@@ -196,30 +201,29 @@ def load_contexts(
             if key not in features:
                 raise ValueError(f"{name} has no column {key!r}; its columns are: "
                                  f"{', '.join(features)}")
-        if with_actions and ACTION_KEY not in features:
-            raise ValueError(f"{name} has no {ACTION_KEY!r} column, which this model needs; "
+        if with_actions and ACTION not in features:
+            raise ValueError(f"{name} has no {ACTION!r} column, which this model needs; "
                              f"its columns are: {', '.join(features)}")
-        optional = [k for k in ("next.done", "meta_episode_index", "variation_index")
-                    if k in features]
-        if with_goals and GOAL_KEY in features:
-            optional.append(GOAL_KEY)
+        optional = [k for k in (DONE, META_EPISODE_INDEX, VARIATION_INDEX) if k in features]
+        if with_goals and OBS_GOAL in features:
+            optional.append(OBS_GOAL)
         if with_relabels:
-            if RELABEL_REWARD_KEY not in features or RELABEL_VARIATION_KEY not in features:
-                raise ValueError(f"{name} has no relabelled rewards ({RELABEL_REWARD_KEY}); "
+            if REWARD_RELABEL not in features or VARIATION_INDEX_RELABEL not in features:
+                raise ValueError(f"{name} has no relabelled rewards ({REWARD_RELABEL}); "
                                  "collect it with craft collect --relabel K, or train on it "
                                  "without --relabel")
-            optional += [RELABEL_REWARD_KEY, RELABEL_VARIATION_KEY]
-            if with_goals and RELABEL_GOAL_KEY in features:
-                optional.append(RELABEL_GOAL_KEY)
+            optional += [REWARD_RELABEL, VARIATION_INDEX_RELABEL]
+            if with_goals and OBS_GOAL_RELABEL in features:
+                optional.append(OBS_GOAL_RELABEL)
         columns = [state_key, reward_key, "episode_index", "task_index", *optional]
         if with_actions:
-            columns.append(ACTION_KEY)
+            columns.append(ACTION)
         cols = read_columns(root, columns)
         episode = cols["episode_index"].reshape(-1)
         _check_finite(state_key, cols[state_key], episode, str(name))
         _check_finite(reward_key, cols[reward_key], episode, str(name))
         if with_relabels:
-            _check_finite(RELABEL_REWARD_KEY, cols[RELABEL_REWARD_KEY], episode, str(name))
+            _check_finite(REWARD_RELABEL, cols[REWARD_RELABEL], episode, str(name))
         tasks = read_tasks(root)
         parts.append((str(name), cols, episode, tasks, group_offset))
         group_offset += int(episode.max()) + 1
@@ -237,19 +241,19 @@ def _add_relabels(data: ContextData, parts, with_goals: bool) -> None:
     """The relabelled views of every part, padded to the most relabels of any part (padding:
     group -1, rewards NaN, never a view)."""
     # lerobot stores a (1,) feature as a scalar column: K = 1 reads back 1-D
-    k = max(p[1][RELABEL_REWARD_KEY].reshape(len(p[2]), -1).shape[1] for p in parts)
+    k = max(p[1][REWARD_RELABEL].reshape(len(p[2]), -1).shape[1] for p in parts)
     rewards, goals, groups = [], [], []
     first_context = 0
     for _source, cols, episode, _tasks, _offset in parts:
         n = len(episode)
-        own = cols[RELABEL_REWARD_KEY].reshape(n, -1).astype(np.float32, copy=False)
+        own = cols[REWARD_RELABEL].reshape(n, -1).astype(np.float32, copy=False)
         reward = np.full((n, k), np.nan, np.float32)
         reward[:, :own.shape[1]] = own
         rewards.append(reward)
         if with_goals:
             goal = np.full((n, k, 3), np.nan, np.float32)
-            if RELABEL_GOAL_KEY in cols:
-                goal[:, :own.shape[1]] = cols[RELABEL_GOAL_KEY].reshape(n, own.shape[1], 3)
+            if OBS_GOAL_RELABEL in cols:
+                goal[:, :own.shape[1]] = cols[OBS_GOAL_RELABEL].reshape(n, own.shape[1], 3)
             goals.append(goal)
         # the part's contexts are the next ones of data, in order
         starts = data.context_starts[first_context:] - data.context_starts[first_context]
@@ -267,11 +271,11 @@ def _add_relabels(data: ContextData, parts, with_goals: bool) -> None:
 def _relabel_groups(cols: dict, starts: np.ndarray, context_groups: np.ndarray) -> np.ndarray:
     """(C, K): the group of the context whose variation (same task) each relabelled view's goal
     is; :data:`UNSEEN_GROUP` where the part has no context of that variation."""
-    relabel = cols[RELABEL_VARIATION_KEY].reshape(len(cols[RELABEL_REWARD_KEY]), -1)[starts]
-    if "variation_index" not in cols:
+    relabel = cols[VARIATION_INDEX_RELABEL].reshape(len(cols[REWARD_RELABEL]), -1)[starts]
+    if VARIATION_INDEX not in cols:
         return np.full(relabel.shape, UNSEEN_GROUP, np.int64)
     task = cols["task_index"].reshape(-1)[starts]
-    variation = cols["variation_index"].reshape(-1)[starts]
+    variation = cols[VARIATION_INDEX].reshape(-1)[starts]
     group_of = {(int(t), int(v)): int(g) for t, v, g in zip(task, variation, context_groups,
                                                             strict=True)}
     return np.array([[group_of.get((int(t), int(v)), UNSEEN_GROUP) for v in row]
@@ -287,19 +291,19 @@ def _assemble(parts, state_key, reward_key, with_actions, with_goals) -> Context
         n = len(episode)
         reset = np.ones(n, bool)
         reset[1:] = episode[1:] != episode[:-1]
-        if "next.done" in cols:  # a done inside an episode also ends it
-            reset[1:] |= cols["next.done"].reshape(-1)[:-1].astype(bool)
+        if DONE in cols:  # a done inside an episode also ends it
+            reset[1:] |= cols[DONE].reshape(-1)[:-1].astype(bool)
         last = np.roll(reset, -1)
         last[-1] = True
-        if "meta_episode_index" in cols:
-            context_id = cols["meta_episode_index"].reshape(-1)
+        if META_EPISODE_INDEX in cols:
+            context_id = cols[META_EPISODE_INDEX].reshape(-1)
         else:
             context_id = np.cumsum(reset)
         context_start = np.flatnonzero(np.r_[True, context_id[1:] != context_id[:-1]])
         context_len = np.diff(np.r_[context_start, n])
         task_index = cols["task_index"].reshape(-1)
-        if "variation_index" in cols:  # hold out whole task variations
-            keys = task_index * 1_000_003 + cols["variation_index"].reshape(-1)
+        if VARIATION_INDEX in cols:  # hold out whole task variations
+            keys = task_index * 1_000_003 + cols[VARIATION_INDEX].reshape(-1)
             _, group = np.unique(keys[context_start], return_inverse=True)
         else:  # nothing says which contexts share a variation: each is its own
             group = np.arange(len(context_start))
@@ -308,9 +312,9 @@ def _assemble(parts, state_key, reward_key, with_actions, with_goals) -> Context
         resets.append(reset)
         lasts.append(last)
         if with_actions:
-            actions.append(cols[ACTION_KEY].astype(np.float32, copy=False))
+            actions.append(cols[ACTION].astype(np.float32, copy=False))
         if with_goals:
-            goals.append(cols[GOAL_KEY].astype(np.float32, copy=False) if GOAL_KEY in cols
+            goals.append(cols[OBS_GOAL].astype(np.float32, copy=False) if OBS_GOAL in cols
                          else np.full((n, 3), np.nan, np.float32))
         starts.append(context_start + offset)
         lengths.append(context_len)

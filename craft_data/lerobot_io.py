@@ -12,8 +12,24 @@ from pathlib import Path
 import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-# VIDEO_BACKEND and silence_lerobot_logging are re-exported (``as``): the pipelines and tests
-# import them from here.
+# VIDEO_BACKEND, silence_lerobot_logging and RELABEL_COLUMNS are re-exported (``as``): the
+# pipelines and tests import them from here.
+from craft_data.features import (
+    ACTION,
+    ACTION_NOISE,
+    DONE,
+    EPISODE_IN_META,
+    META_EPISODE_INDEX,
+    OBS_GOAL,
+    OBS_GOAL_RELABEL,
+    OBS_STATE,
+    REWARD,
+    REWARD_RELABEL,
+    SUCCESS,
+    VARIATION_INDEX,
+    VARIATION_INDEX_RELABEL,
+)
+from craft_data.features import RELABEL_COLUMNS as RELABEL_COLUMNS
 from craft_data.lerobot_compat import VIDEO_BACKEND as VIDEO_BACKEND
 from craft_data.lerobot_compat import fast_state_only_writes, video_backend
 from craft_data.lerobot_compat import silence_lerobot_logging as silence_lerobot_logging
@@ -23,19 +39,14 @@ ROBOT_TYPE = "sawyer"
 
 # Per-frame bookkeeping columns that describe where a frame sits in the collection.
 INDEX_COLUMNS = {
-    "variation_index": ("int64", "index of the task variation (0..49 within its task)"),
-    "meta_episode_index": ("int64", "index of the meta-episode in the dataset (unique)"),
-    "episode_in_meta": ("int64", "position of the episode inside its meta-episode"),
+    VARIATION_INDEX: ("int64", "index of the task variation (0..49 within its task)"),
+    META_EPISODE_INDEX: ("int64", "index of the meta-episode in the dataset (unique)"),
+    EPISODE_IN_META: ("int64", "position of the episode inside its meta-episode"),
 }
 
 
 def _feature(dtype: str, shape: tuple[int, ...], names: list[str] | None = None) -> dict:
     return {"dtype": dtype, "shape": shape, "names": names}
-
-
-# With ``craft collect --relabel K``: the rewards, goals and variations of K other variations
-# of the frame's task, the same states relabelled (BOReL's reward relabelling).
-RELABEL_COLUMNS = ("next.reward_relabel", "observation.goal_relabel", "variation_index_relabel")
 
 
 def collection_features(state_dim: int, action_dim: int, record_actions: bool,
@@ -44,30 +55,30 @@ def collection_features(state_dim: int, action_dim: int, record_actions: bool,
     learner's experience, whose actions are sampled, not noised; ``relabel`` K > 0: the
     :data:`RELABEL_COLUMNS`, K of each a frame)."""
     features = {
-        "observation.state": _feature("float32", (state_dim,)),
+        OBS_STATE: _feature("float32", (state_dim,)),
         # Privileged: where the hidden goal was. For probes and analysis, never a model input.
-        "observation.goal": _feature("float32", (3,), ["x", "y", "z"]),
+        OBS_GOAL: _feature("float32", (3,), ["x", "y", "z"]),
     }
     if record_actions:
-        features["action"] = _feature("float32", (action_dim,))
+        features[ACTION] = _feature("float32", (action_dim,))
     features |= {
-        "next.reward": _feature("float32", (1,)),
-        "next.done": _feature("bool", (1,)),
-        "next.success": _feature("bool", (1,)),
+        REWARD: _feature("float32", (1,)),
+        DONE: _feature("bool", (1,)),
+        SUCCESS: _feature("bool", (1,)),
     }
     for name, (dtype, _doc) in INDEX_COLUMNS.items():
         features[name] = _feature(dtype, (1,))
     if noise_column:
-        features["action_noise"] = _feature("float32", (1,))
+        features[ACTION_NOISE] = _feature("float32", (1,))
     if relabel:
         features |= {
-            "next.reward_relabel": _feature("float32", (relabel,)),
+            REWARD_RELABEL: _feature("float32", (relabel,)),
             # flat (x0, y0, z0, x1, ...): lerobot's aggregate_datasets (--backend ray's merge)
             # cannot convert a 2-D (K, 3) feature
-            "observation.goal_relabel": _feature(
+            OBS_GOAL_RELABEL: _feature(
                 "float32", (3 * relabel,), [f"{axis}{k}" for k in range(relabel)
                                             for axis in "xyz"]),
-            "variation_index_relabel": _feature("int64", (relabel,)),
+            VARIATION_INDEX_RELABEL: _feature("int64", (relabel,)),
         }
     return features
 
@@ -76,12 +87,12 @@ def recording_features(state_names: list[str], with_success: bool) -> dict:
     """The LeRobot feature spec of an imported recording (``craft import-mcap``): action-free,
     no goal or meta-episode columns; the state's dimensions named after its source fields."""
     features = {
-        "observation.state": _feature("float32", (len(state_names),), list(state_names)),
-        "next.reward": _feature("float32", (1,)),
-        "next.done": _feature("bool", (1,)),
+        OBS_STATE: _feature("float32", (len(state_names),), list(state_names)),
+        REWARD: _feature("float32", (1,)),
+        DONE: _feature("bool", (1,)),
     }
     if with_success:
-        features["next.success"] = _feature("bool", (1,))
+        features[SUCCESS] = _feature("bool", (1,))
     return features
 
 
@@ -111,7 +122,7 @@ def save_episode_arrays(
 
     ``columns`` holds every feature of the dataset; lerobot fills in the index columns.
     """
-    n = len(columns["next.reward"])
+    n = len(columns[REWARD])
     buffer: dict = {
         "size": n,
         "task": [task] * n,

@@ -156,6 +156,21 @@ def run_meta_episode(spec: MetaEpisodeSpec) -> dict[str, np.ndarray]:
     ``next.reward_relabel`` (N, K), ``observation.goal_relabel`` (N, K, 3) (stored flat, K * 3) and
     ``variation_index_relabel`` (N, K).
     """
+    # here, not at the top: the environment workers of craft_data.vector_env import this module
+    # (scripted_action) and stay free of torch, which lerobot's feature names import
+    from craft_data.features import (
+        ACTION,
+        DONE,
+        EPISODE_IN_META,
+        OBS_GOAL,
+        OBS_GOAL_RELABEL,
+        OBS_STATE,
+        REWARD,
+        REWARD_RELABEL,
+        SUCCESS,
+        VARIATION_INDEX_RELABEL,
+    )
+
     env, policy = _CACHE.get(spec.task_name)
     env.set_task(spec.task)
     env.max_path_length = max(env.max_path_length, spec.max_steps)
@@ -165,22 +180,22 @@ def run_meta_episode(spec: MetaEpisodeSpec) -> dict[str, np.ndarray]:
 
     n = spec.episodes * spec.max_steps
     out = {
-        "observation.state": np.empty((n, STATE_DIM), np.float32),
-        "observation.goal": np.empty((n, 3), np.float32),
-        "action": np.empty((n, ACTION_DIM), np.float32),
-        "next.reward": np.empty(n, np.float32),
-        "next.done": np.zeros(n, bool),
-        "next.success": np.empty(n, bool),
-        "episode_in_meta": np.repeat(np.arange(spec.episodes), spec.max_steps),
+        OBS_STATE: np.empty((n, STATE_DIM), np.float32),
+        OBS_GOAL: np.empty((n, 3), np.float32),
+        ACTION: np.empty((n, ACTION_DIM), np.float32),
+        REWARD: np.empty(n, np.float32),
+        DONE: np.zeros(n, bool),
+        SUCCESS: np.empty(n, bool),
+        EPISODE_IN_META: np.repeat(np.arange(spec.episodes), spec.max_steps),
         "frame_index": np.tile(np.arange(spec.max_steps), spec.episodes),
     }
     relabel_goals = np.array([_CACHE.goal(spec.task_name, task)
                               for _, task in spec.relabels]).reshape(-1, 3)
     k = len(relabel_goals)
     if k:
-        out["next.reward_relabel"] = np.empty((n, k), np.float32)
-        out["observation.goal_relabel"] = np.tile(relabel_goals.astype(np.float32), (n, 1, 1))
-        out["variation_index_relabel"] = np.tile(
+        out[REWARD_RELABEL] = np.empty((n, k), np.float32)
+        out[OBS_GOAL_RELABEL] = np.tile(relabel_goals.astype(np.float32), (n, 1, 1))
+        out[VARIATION_INDEX_RELABEL] = np.tile(
             np.array([v for v, _ in spec.relabels], np.int64), (n, 1))
     with warnings.catch_warnings():
         # MetaWorld's policies warn that their gains exceed the action bounds (the env clips).
@@ -197,18 +212,17 @@ def run_meta_episode(spec: MetaEpisodeSpec) -> dict[str, np.ndarray]:
                     if spec.noise > 0:
                         action = action + rng.normal(0.0, spec.noise, ACTION_DIM)
                 action = np.clip(action, -1.0, 1.0).astype(np.float32)
-                out["observation.state"][i] = obs
-                out["observation.goal"][i] = goal
-                out["action"][i] = action
+                out[OBS_STATE][i] = obs
+                out[OBS_GOAL][i] = goal
+                out[ACTION][i] = action
                 obs, reward, _terminated, _truncated, info = env.step(action)
-                out["next.reward"][i] = reward
+                out[REWARD][i] = reward
                 if k:
-                    out["next.reward_relabel"][i] = relabelled_rewards(env, obs, action,
-                                                                       relabel_goals)
-                out["next.success"][i] = bool(info["success"])
+                    out[REWARD_RELABEL][i] = relabelled_rewards(env, obs, action, relabel_goals)
+                out[SUCCESS][i] = bool(info["success"])
                 i += 1
-            out["next.done"][i - 1] = True
-    out["observation.state"][:, GOAL_SLICE] = 0.0
+            out[DONE][i - 1] = True
+    out[OBS_STATE][:, GOAL_SLICE] = 0.0
     return out
 
 

@@ -39,6 +39,13 @@ from craft_data.collection_store import (
     collection_status,
     read_settings,
 )
+from craft_data.features import (
+    ACTION,
+    ACTION_NOISE,
+    META_EPISODE_INDEX,
+    REWARD,
+    VARIATION_INDEX,
+)
 from craft_data.lerobot_io import (
     collection_features,
     create_dataset,
@@ -217,13 +224,13 @@ def collection_settings(config: CollectConfig, tasks: list[TaskVariations]) -> d
 
 def _split_episodes(spec: MetaEpisodeSpec, arrays: dict[str, np.ndarray],
                     record_actions: bool) -> list[dict[str, np.ndarray]]:
-    n = len(arrays["next.reward"])
+    n = len(arrays[REWARD])
     arrays = dict(arrays)
     if not record_actions:
-        arrays.pop("action")
-    arrays["variation_index"] = np.full(n, spec.variation_index, np.int64)
-    arrays["meta_episode_index"] = np.full(n, spec.index, np.int64)
-    arrays["action_noise"] = np.full(n, spec.noise, np.float32)
+        arrays.pop(ACTION)
+    arrays[VARIATION_INDEX] = np.full(n, spec.variation_index, np.int64)
+    arrays[META_EPISODE_INDEX] = np.full(n, spec.index, np.int64)
+    arrays[ACTION_NOISE] = np.full(n, spec.noise, np.float32)
     arrays.pop("frame_index")
     steps = spec.max_steps
     return [{k: v[e * steps:(e + 1) * steps] for k, v in arrays.items()}

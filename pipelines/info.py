@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from craft_data.collection_store import collection_status
+from craft_data.features import REWARD, SUCCESS
 from craft_data.frames import read_columns, read_info, read_tasks
 from craft_data.hub import resolve_dataset
 
@@ -29,18 +30,18 @@ def dataset_info(dataset: str | Path) -> dict:
         }
     info = read_info(root)
     features = info["features"]
-    wanted = ["episode_index", "task_index", "next.reward"]
-    has_success = "next.success" in features
+    wanted = ["episode_index", "task_index", REWARD]
+    has_success = SUCCESS in features
     if has_success:
-        wanted.append("next.success")
+        wanted.append(SUCCESS)
     cols = read_columns(root, wanted)
     tasks = read_tasks(root)
     episodes, first = np.unique(cols["episode_index"], return_index=True)
     inverse = np.searchsorted(episodes, cols["episode_index"])
-    returns = np.bincount(inverse, weights=cols["next.reward"].reshape(-1), minlength=len(episodes))
+    returns = np.bincount(inverse, weights=cols[REWARD].reshape(-1), minlength=len(episodes))
     episode_task = cols["task_index"].reshape(-1)[first]
     if has_success:
-        succeeded = np.bincount(inverse, weights=cols["next.success"].reshape(-1).astype(float),
+        succeeded = np.bincount(inverse, weights=cols[SUCCESS].reshape(-1).astype(float),
                                 minlength=len(episodes)) > 0
     per_task = {}
     for task_index in np.unique(episode_task):

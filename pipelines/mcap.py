@@ -32,7 +32,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from craft_data.contexts import DEFAULT_REWARD_KEY, DEFAULT_STATE_KEY, load_contexts
+from craft_data.contexts import load_contexts
+from craft_data.features import DONE, OBS_STATE, REWARD, SUCCESS
 from craft_data.frames import read_columns, read_info, read_tasks
 from craft_data.hub import resolve_dataset
 from craft_data.lerobot_io import (
@@ -277,10 +278,10 @@ def _episodes(recording: Recording) -> tuple[list[ImportedEpisode], int]:
             continue
         done = np.zeros(n, bool)
         done[-1] = True
-        columns = {"observation.state": recording.states[start:stop],
-                   "next.reward": recording.rewards[start:stop], "next.done": done}
+        columns = {OBS_STATE: recording.states[start:stop],
+                   REWARD: recording.rewards[start:stop], DONE: done}
         if recording.success is not None:
-            columns["next.success"] = recording.success[start:stop]
+            columns[SUCCESS] = recording.success[start:stop]
         out.append(ImportedEpisode(
             task=recording.episode_tasks[int(recording.episode[start])], columns=columns,
             source={"file": str(recording.path), "frames": int(n),
@@ -323,7 +324,7 @@ def import_mcap(config: ImportConfig) -> ImportResult:
     rate = float(1e9 / np.median(periods)) if len(periods) else None
     result = ImportResult(
         out=config.out, files=len(recordings), messages=messages,
-        frames=sum(len(e.columns["next.reward"]) for e in episodes), episodes=len(episodes),
+        frames=sum(len(e.columns[REWARD]) for e in episodes), episodes=len(episodes),
         state_dim=len(names), state_names=names, dropped_no_reward=dropped,
         dropped_no_success=dropped_success, short_episodes=short, state_rate_hz=rate,
         seconds=0.0)
@@ -383,8 +384,8 @@ class ExportConfig:
     out: Path  # a new .mcap file
     episodes: tuple[int, ...] | None = None  # episode indices; None: all
     belief: str | None = None  # a pretraining run, a checkpoint or a hub model id
-    state_key: str = DEFAULT_STATE_KEY
-    reward_key: str = DEFAULT_REWARD_KEY
+    state_key: str = OBS_STATE
+    reward_key: str = REWARD
     device: str = "cpu"
 
     def __post_init__(self) -> None:
@@ -496,9 +497,9 @@ def export_mcap(config: ExportConfig) -> ExportResult:
     info = read_info(root)
     fps = int(info["fps"])
     features = info["features"]
-    with_success = "next.success" in features
+    with_success = SUCCESS in features
     keys = [config.state_key, config.reward_key, "episode_index", "frame_index", "timestamp",
-            "task_index", *(["next.success"] if with_success else [])]
+            "task_index", *([SUCCESS] if with_success else [])]
     cols = read_columns(root, keys)
     episode = cols["episode_index"].reshape(-1)
     present = np.unique(episode)
@@ -545,7 +546,7 @@ def export_mcap(config: ExportConfig) -> ExportResult:
                                  {**where, "value": rewards[frame].item()})
                     if with_success:
                         writer.write(TOPICS["success"], log_time, {
-                            **where, "value": bool(cols["next.success"].reshape(-1)[frame])})
+                            **where, "value": bool(cols[SUCCESS].reshape(-1)[frame])})
                     if mu is not None:
                         writer.write(TOPICS["belief"], log_time, {
                             **where, "mean": mu[frame].tolist(), "std": std[frame].tolist()})

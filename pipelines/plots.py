@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from craft_data.features import OBS_STATE, REWARD
 from pipelines.config_file import check_at_least
 from pipelines.run_groups import RunGroup, RunRecord, group_runs, load_runs
 from pipelines.seen_tasks import collection_settings
@@ -68,8 +69,8 @@ class PlotConfig:
     episodes_per_meta: int | None = None  # rollouts: n_H; None: the run's
     max_steps: int | None = None  # rollouts: H; None: the run's
     workers: int = 2  # rollouts: environment processes per task
-    state_key: str = "observation.state"
-    reward_key: str = "next.reward"
+    state_key: str = OBS_STATE
+    reward_key: str = REWARD
     seed: int = 0  # rollouts' draws and the UMAP layout
     smooth: int = 1  # learning curves: trailing mean over this many logged points (1: raw)
 

@@ -25,14 +25,13 @@ import torch
 from torch import nn
 
 from craft_data.contexts import (
-    DEFAULT_REWARD_KEY,
-    DEFAULT_STATE_KEY,
     Batch,
     ContextData,
     Normalization,
     load_contexts,
     sample_windows,
 )
+from craft_data.features import OBS_STATE, REWARD
 from craft_data.frames import read_tasks
 from craft_data.hub import resolve_dataset
 from craft_model import (
@@ -90,8 +89,8 @@ class PretrainConfig:
     val_fraction: float = 0.1  # share of task variations held out
     seed: int = 0
     resume: bool = False
-    state_key: str = DEFAULT_STATE_KEY
-    reward_key: str = DEFAULT_REWARD_KEY
+    state_key: str = OBS_STATE
+    reward_key: str = REWARD
     # next (the paper's ELBO) or all (VariBAD's: past and future rewards); None: the model's
     # own default (varibad decodes all, as VariBAD does; the others next)
     decode: str | None = None

@@ -59,7 +59,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from craft_data.contexts import DEFAULT_REWARD_KEY, DEFAULT_STATE_KEY, ContextData, load_contexts
+from craft_data.contexts import ContextData, load_contexts
+from craft_data.features import OBS_STATE, REWARD
 from craft_model import BeliefModel, arrival_rewards, load_belief
 from craft_model.modeling_belief import MIN_STD
 
@@ -473,8 +474,8 @@ def probe_beliefs(belief: BeliefModel, data: ContextData,
     return result
 
 
-def probe_run(run: str | Path, dataset: str | Path, state_key: str = DEFAULT_STATE_KEY,
-              reward_key: str = DEFAULT_REWARD_KEY, positions: Sequence[int] = DEFAULT_POSITIONS,
+def probe_run(run: str | Path, dataset: str | Path, state_key: str = OBS_STATE,
+              reward_key: str = REWARD, positions: Sequence[int] = DEFAULT_POSITIONS,
               folds: int = DEFAULT_FOLDS, seed: int = 0, device: str = "cpu") -> dict:
     """``craft probe RUN DATASET``: load the run's belief and the dataset, then probe."""
     belief = load_belief(run, device=device)

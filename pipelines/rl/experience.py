@@ -10,6 +10,17 @@ import numpy as np
 from craft_data.benchmarks import ACTION_DIM, STATE_DIM
 from craft_data.collection_store import CollectionStore, collection_status
 from craft_data.contexts import load_contexts
+from craft_data.features import (
+    ACTION,
+    DONE,
+    EPISODE_IN_META,
+    META_EPISODE_INDEX,
+    OBS_GOAL,
+    OBS_STATE,
+    REWARD,
+    SUCCESS,
+    VARIATION_INDEX,
+)
 from craft_data.lerobot_io import collection_features
 from pipelines.rl.belief_updates import MetaEpisodeBuffer
 from pipelines.rl.rollout import Rollout
@@ -58,13 +69,13 @@ class Experience:
             for e in range(episodes_per_meta):
                 f = slice(e * H, (e + 1) * H)
                 episodes.append({
-                    "observation.state": rollout.states[f, k],
-                    "observation.goal": rollout.goals[f, k], "action": rollout.executed[f, k],
-                    "next.reward": rollout.rewards[f, k], "next.done": done,
-                    "next.success": rollout.success[f, k],
-                    "variation_index": np.full(H, rollout.variations[k], np.int64),
-                    "meta_episode_index": np.full(H, index, np.int64),
-                    "episode_in_meta": np.full(H, e, np.int64)})
+                    OBS_STATE: rollout.states[f, k],
+                    OBS_GOAL: rollout.goals[f, k], ACTION: rollout.executed[f, k],
+                    REWARD: rollout.rewards[f, k], DONE: done,
+                    SUCCESS: rollout.success[f, k],
+                    VARIATION_INDEX: np.full(H, rollout.variations[k], np.int64),
+                    META_EPISODE_INDEX: np.full(H, index, np.int64),
+                    EPISODE_IN_META: np.full(H, e, np.int64)})
             self.store.append(index, rollout.tasks[k], episodes, final=False)
 
     def commit(self, final: bool) -> int:
