@@ -68,7 +68,7 @@ def train(steps: int, T: int, episode: int, seed: int):
 
 def quantise_slot_(cache, slot: int) -> None:
     """Round slot `slot` of every buffer to int8 with one scale per (token, head, k or v)."""
-    for buf in cache.buffers.values():
+    for buf in cache.buffers:
         x = buf[..., slot, :]
         scale = x.abs().amax(-1, keepdim=True).clamp(min=1e-12) / 127
         x.copy_((x / scale).round().clamp(-127, 127) * scale)

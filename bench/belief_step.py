@@ -80,7 +80,7 @@ def filled_cache(belief, batch: int, tokens: int, kv_dtype: torch.dtype):
     cache = belief.start(batch, kv_dtype=kv_dtype)
     belief.reserve(cache, tokens + 1)
     g = torch.Generator().manual_seed(1)
-    for buf in cache.buffers.values():
+    for buf in cache.buffers:
         buf.copy_(torch.randn(buf.shape, generator=g).to(buf.dtype))
     cache.lengths.fill_(tokens)
     return cache
@@ -92,7 +92,7 @@ def floor_seconds(cache, context: int, device: torch.device, repeats: int) -> tu
     a row vector (the pattern of attention's weights times values, the fastest of the bmm
     layouts that read them on a CPU)."""
     rows, bytes_read, dtype, head = 0, 0, None, 0
-    for buf in cache.buffers.values():
+    for buf in cache.buffers:
         n, hd = buf.shape[:-2].numel(), buf.shape[-1]  # rows of keys or values, head size
         rows += n
         bytes_read += n * context * hd * buf.element_size()

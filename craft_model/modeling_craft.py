@@ -145,19 +145,21 @@ class CrossAttentionBlock(AttentionBlock):
 
 @dataclass
 class CraftCache(BeliefCache):
-    """Keys and values of every attention layer, by name: "self{i}" (2, B, 2, n_heads,
-    capacity, head_dim) holds self-attention block i's keys and values (third axis) of the
-    state and reward streams (first axis); "cross{i}" (2, B, n_heads, capacity, head_dim) those
-    of cross-attention block i. Row b holds its context at slots 0..lengths[b]-1; slots beyond
-    are stale and masked. Capacity starts at 256 and doubles (or `CraftBelief.reserve`), up to
-    max_context_len; a step writes its token in place and attends to a slice of the buffers,
-    so it copies no cache."""
+    """Keys and values of every attention layer, one buffer per block: `self_kv[i]` (2, B, 2,
+    n_heads, capacity, head_dim) holds self-attention block i's keys and values (third axis) of
+    the state and reward streams (first axis); `cross_kv[i]` (2, B, n_heads, capacity,
+    head_dim) those of cross-attention block i. Row b holds its context at slots
+    0..lengths[b]-1; slots beyond are stale and masked. Capacity starts at 256 and doubles (or
+    `CraftBelief.reserve`), up to max_context_len; a step writes its token in place and attends
+    to a slice of the buffers, so it copies no cache."""
 
-    buffers: dict[str, Tensor]
+    self_kv: list[Tensor]
+    cross_kv: list[Tensor]
     # (keys, values) views of each buffer as SDPA reads them, (rows, n_heads, capacity,
     # head_dim), and the step's embedding input (2, B, width) with views of its state and
     # reward parts: made once, not per step
-    views: dict[str, tuple[Tensor, Tensor]] = field(default_factory=dict)
+    self_views: list[tuple[Tensor, Tensor]] = field(default_factory=list)
+    cross_views: list[tuple[Tensor, Tensor]] = field(default_factory=list)
     inputs: tuple[Tensor, Tensor, Tensor] | None = None
     # on a GPU, the bucketed step's CUDA graphs (bucket -> graph, its output) and what they
     # were captured for (packed weights, capacity, memory pool)
@@ -165,8 +167,13 @@ class CraftCache(BeliefCache):
     graph_key: tuple | None = None
 
     @property
+    def buffers(self) -> list[Tensor]:
+        """Every block's buffer, the self-attention blocks' first."""
+        return [*self.self_kv, *self.cross_kv]
+
+    @property
     def capacity(self) -> int:
-        return next(iter(self.buffers.values())).shape[-2]
+        return self.self_kv[0].shape[-2]
 
 
 _VERSION = operator.attrgetter("_version")
@@ -191,6 +198,13 @@ def _stack(pairs: list[tuple[Tensor, Tensor]]) -> tuple[Tensor, Tensor]:
 
 def _padded(w: Tensor, rows: int, cols: int) -> Tensor:
     return F.pad(w, (0, cols - w.shape[-1], 0, rows - w.shape[0]))
+
+
+def _grown(buf: Tensor, old: int, new: int) -> Tensor:
+    """A cache buffer with `new` slots (second-last axis), its first `old` copied."""
+    grown = buf.new_zeros(*buf.shape[:-2], new, buf.shape[-1])
+    grown[..., :old, :] = buf
+    return grown
 
 
 @dataclass
@@ -327,14 +341,12 @@ class CraftBelief(BeliefModel):
         H, hd = cfg.n_heads, cfg.d_model // cfg.n_heads
         C = min(CACHE_CHUNK, cfg.max_context_len)
         weight = self.head.weight
-        buffers = {}
-        for i in range(cfg.n_blocks):
-            buffers[f"self{i}"] = weight.new_zeros((2, batch_size, 2, H, C, hd), dtype=kv_dtype)
-        for i in range(cfg.n_blocks):
-            buffers[f"cross{i}"] = weight.new_zeros((2, batch_size, H, C, hd), dtype=kv_dtype)
         cache = CraftCache(
             lengths=torch.zeros(batch_size, dtype=torch.long, device=weight.device),
-            buffers=buffers,
+            self_kv=[weight.new_zeros((2, batch_size, 2, H, C, hd), dtype=kv_dtype)
+                     for _ in range(cfg.n_blocks)],
+            cross_kv=[weight.new_zeros((2, batch_size, H, C, hd), dtype=kv_dtype)
+                      for _ in range(cfg.n_blocks)],
         )
         inputs = weight.new_zeros(2, batch_size, max(cfg.state_dim, 2))
         cache.inputs = (inputs, inputs[0, :, :cfg.state_dim], inputs[1, :, :2])
@@ -345,13 +357,11 @@ class CraftBelief(BeliefModel):
 
     @staticmethod
     def _make_views(cache: CraftCache) -> None:
-        for name, buf in cache.buffers.items():
-            if name.startswith("self"):
-                _, B, _, H, C, hd = buf.shape
-                cache.views[name] = (buf[:, :, 0].view(2 * B, H, C, hd),
-                                     buf[:, :, 1].view(2 * B, H, C, hd))
-            else:
-                cache.views[name] = (buf[0], buf[1])
+        # view, not reshape: a copy would not see the step's in-place writes
+        _, B, _, H, C, hd = cache.self_kv[0].shape
+        cache.self_views = [(buf[:, :, 0].view(2 * B, H, C, hd), buf[:, :, 1].view(2 * B, H, C, hd))
+                            for buf in cache.self_kv]
+        cache.cross_views = [(buf[0], buf[1]) for buf in cache.cross_kv]
 
     def reserve(self, cache: CraftCache, tokens: int) -> None:
         """Make room for `tokens` per row at once (at most max_context_len), so that no later
@@ -363,10 +373,8 @@ class CraftBelief(BeliefModel):
         if needed <= old:
             return
         new = needed if exact else min(max(needed, 2 * old), self.config.max_context_len)
-        for name, buf in cache.buffers.items():
-            grown = buf.new_zeros(*buf.shape[:-2], new, buf.shape[-1])
-            grown[..., :old, :] = buf
-            cache.buffers[name] = grown
+        cache.self_kv = [_grown(buf, old, new) for buf in cache.self_kv]
+        cache.cross_kv = [_grown(buf, old, new) for buf in cache.cross_kv]
         self._make_views(cache)
 
     def _step_weights(self) -> _StepWeights:
@@ -528,8 +536,7 @@ class CraftBelief(BeliefModel):
         w1, b1, w2, b2 = P.embed
         x = torch.baddbmm(b2, torch.baddbmm(b1, inputs, w1).relu_(), w2)  # (2, B, d)
         for i in range(cfg.n_blocks):
-            name = f"self{i}"
-            buf, (keys, values) = cache.buffers[name], cache.views[name]
+            buf, (keys, values) = cache.self_kv[i], cache.self_views[i]
             y = torch.baddbmm(P.qkv[i][1], F.layer_norm(x, (d,), eps=eps), P.qkv[i][0])
             _rotate_(y[..., :2 * d].view(2, B, 2, H, hd), at.rot_s)  # queries and keys
             at.write(buf, y[..., d:].view(2, B, 2, H, hd))
@@ -552,12 +559,12 @@ class CraftBelief(BeliefModel):
             kv = kv.view(2, B, H, hd)
             if i > 0:
                 _rotate_(kv[0], at.rot)
-            at.write(cache.buffers[f"cross{i}"], kv)
+            at.write(cache.cross_kv[i], kv)
         if not cross_attend:
             return u[0]
         h = u[0]
         for i in range(cfg.n_blocks):
-            buf, (keys, values) = cache.buffers[f"cross{i}"], cache.views[f"cross{i}"]
+            buf, (keys, values) = cache.cross_kv[i], cache.cross_views[i]
             if i == 0:
                 q = qkv[0]
             else:

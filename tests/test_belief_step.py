@@ -91,7 +91,7 @@ def test_bfloat16_cache_stays_within_bf16_tolerance_of_infer(name):
     assert mu_s.dtype == torch.float32
     error = max((mu_s - mu).abs().max().item(), (std_s - std).abs().max().item())
     if name == "craft":
-        assert all(b.dtype == torch.bfloat16 for b in cache.buffers.values())
+        assert all(b.dtype == torch.bfloat16 for b in cache.buffers)
         assert 0 < error < 2e-2  # rounded, but only by bf16's 8-bit mantissa
     else:
         assert error < 1e-5
@@ -150,9 +150,9 @@ def test_craft_step_writes_its_cache_in_place():
     cache = belief.start(2, kv_dtype=torch.bfloat16)
     belief.reserve(cache, 300)  # more than the first capacity of 256
     assert cache.capacity == 300
-    storages = {name: buf.data_ptr() for name, buf in cache.buffers.items()}
+    storages = [buf.data_ptr() for buf in cache.buffers]
     run_steps(belief, cache, states, rho, resets, actions)
-    assert {name: buf.data_ptr() for name, buf in cache.buffers.items()} == storages
+    assert [buf.data_ptr() for buf in cache.buffers] == storages
     # and without a reservation the capacity doubles when full, keeping what was cached
     grown = belief.start(2)
     mu_s, _ = run_steps(belief, grown, states, rho, resets, actions)
