@@ -283,7 +283,9 @@ def finetune(
     ctx: typer.Context,
     out: Annotated[Path | None, typer.Option(help="Run directory.")] = None,
     belief: Annotated[str, typer.Option(
-        help="craft, craft-sd, gru, varibad, or none (plain PPO on the state).")] = "craft",
+        help="craft, craft-sd, gru, varibad, none (plain PPO on the state), or oracle (the "
+        "hidden goal in place of a belief: an upper bound for research, never a result; "
+        "labelled so in every report, refused by push and --official).")] = "craft",
     belief_init: Annotated[str | None, typer.Option(
         help="Pretrained belief: a run dir, a checkpoint dir or a hub model id.")] = None,
     belief_mode: Annotated[str, typer.Option(
@@ -318,7 +320,8 @@ def finetune(
         "--normalize-rewards/--no-normalize-rewards",
         help="Divide rewards by the running std of the return.")] = True,
     ppo: Annotated[list[str] | None, typer.Option(
-        help="PPO setting KEY=VALUE (repeatable), e.g. update_epochs=4.")] = None,
+        help="PPO setting KEY=VALUE (repeatable), e.g. update_epochs=4; preset=craft|sdvt "
+        "names the settings the paper leaves open (see the README).")] = None,
     elbo: Annotated[list[str] | None, typer.Option(
         help="Online ELBO setting KEY=VALUE (repeatable), e.g. updates=5.")] = None,
     model: Annotated[list[str] | None, typer.Option(

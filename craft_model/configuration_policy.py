@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 from craft_model.configuration_belief import require_layers, require_positive
 
+BELIEF_INPUTS = ("belief", "goal")
+
 
 @dataclass
 class PolicyConfig:
@@ -16,6 +18,11 @@ class PolicyConfig:
     state_embed_dim: int = 64
     belief_embed_dim: int = 64
     init_log_std: float = 0.0
+    # "belief": the belief's (mu, sigma), 2 x belief_dim wide; "goal": the hidden goal itself
+    # (belief_dim wide) in its place, an oracle: an upper bound for research, never a result
+    belief_input: str = "belief"
+    normalize_belief: bool = False  # the belief input through a running normaliser, as the state
+    std_range: tuple[float, float] | None = None  # the action std clamped to [low, high]
 
     def __post_init__(self) -> None:
         self.hidden_layers = tuple(self.hidden_layers)
@@ -26,3 +33,17 @@ class PolicyConfig:
         require_layers("hidden_layers", self.hidden_layers)
         require_positive("state_embed_dim", self.state_embed_dim)
         require_positive("belief_embed_dim", self.belief_embed_dim)
+        if self.belief_input not in BELIEF_INPUTS:
+            raise ValueError(f"belief_input must be one of {BELIEF_INPUTS}, got "
+                             f"{self.belief_input!r}")
+        if self.std_range is not None:
+            self.std_range = tuple(self.std_range)
+            low, high = self.std_range
+            if not 0 < low <= high:
+                raise ValueError(f"std_range must be (low, high) with 0 < low <= high, got "
+                                 f"{self.std_range}")
+
+    @property
+    def input_dim(self) -> int:
+        """The width of the belief input: (mu, sigma), or the goal; 0 without one."""
+        return self.belief_dim * (2 if self.belief_input == "belief" else 1)

@@ -68,7 +68,7 @@ class _Trunk(nn.Module):
         width = config.state_embed_dim
         self.belief_embed = None
         if config.belief_dim:
-            self.belief_embed = nn.Sequential(_layer(2 * config.belief_dim,
+            self.belief_embed = nn.Sequential(_layer(config.input_dim,
                                                      config.belief_embed_dim), nn.Tanh())
             width += config.belief_embed_dim
         layers: list[nn.Module] = []
@@ -85,26 +85,45 @@ class _Trunk(nn.Module):
         return self.net(h)
 
 
+def _std(log_std: Tensor, config: PolicyConfig) -> Tensor:
+    std = log_std.exp()
+    return std if config.std_range is None else std.clamp(*config.std_range)
+
+
 class ActorCritic(nn.Module):
     """``act`` samples, ``evaluate`` scores stored actions; inputs are raw states and the
-    belief's concatenated (mu, sigma) (or None without a belief)."""
+    belief's concatenated (mu, sigma), or the goal for an oracle (None without either)."""
 
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__()
         self.config = config
         self.state_norm = RunningNorm(config.state_dim)
+        self.belief_norm = (RunningNorm(config.input_dim)
+                            if config.normalize_belief and config.belief_dim else None)
         self.actor = _Trunk(config, config.action_dim, out_gain=0.01)
         self.critic = _Trunk(config, 1, out_gain=1.0)
         self.log_std = nn.Parameter(torch.full((config.action_dim,), config.init_log_std))
 
     def _inputs(self, state: Tensor, belief: Tensor | None) -> tuple[Tensor, Tensor | None]:
         _check_belief_input(self.config, belief)
-        return self.state_norm(state), None if belief is None else belief.detach()
+        if belief is not None:
+            belief = belief.detach()
+            if self.belief_norm is not None:
+                belief = self.belief_norm(belief)
+        return self.state_norm(state), belief
+
+    @torch.no_grad()
+    def update_input_norms(self, states: Tensor, beliefs: Tensor | None) -> None:
+        """The running statistics of the inputs, after an update on them (so that the update
+        saw the inputs the rollout acted on)."""
+        self.state_norm.update(states)
+        if self.belief_norm is not None and beliefs is not None:
+            self.belief_norm.update(beliefs)
 
     def distribution(self, state: Tensor, belief: Tensor | None
                      ) -> torch.distributions.Normal:
         s, b = self._inputs(state, belief)
-        return torch.distributions.Normal(self.actor(s, b), self.log_std.exp())
+        return torch.distributions.Normal(self.actor(s, b), _std(self.log_std, self.config))
 
     def value(self, state: Tensor, belief: Tensor | None) -> Tensor:
         s, b = self._inputs(state, belief)
@@ -144,6 +163,11 @@ class RolloutPolicy:
             self.state_mean = norm.mean.float()
             self.state_std = torch.sqrt(norm.var.float() + norm.eps)
             self.clip = norm.clip
+            self.belief_mean = self.belief_std = None
+            if agent.belief_norm is not None:
+                self.belief_mean = agent.belief_norm.mean.float()
+                self.belief_std = torch.sqrt(agent.belief_norm.var.float()
+                                             + agent.belief_norm.eps)
             first, hidden = zip(*(self._layers(t) for t in (agent.actor, agent.critic)),
                                 strict=True)
             # depth 0: both trunks' embeddings read the same input [state, belief]
@@ -152,8 +176,8 @@ class RolloutPolicy:
             for pair in zip(*hidden, strict=True):  # deeper: block-diagonal actor | critic
                 self.weights.append(torch.block_diag(*(w for w, _ in pair)))
                 self.biases.append(torch.cat([b for _, b in pair]))
-            self.log_std = agent.log_std.detach().clone()
-            self.std = self.log_std.exp()
+            self.std = _std(agent.log_std.detach(), agent.config)
+            self.log_std = self.std.log()
 
     def _layers(self, trunk: _Trunk) -> tuple[tuple[Tensor, Tensor], list[tuple[Tensor, Tensor]]]:
         """The trunk's embedding as one (weight, bias) over [state, belief], then its layers."""
@@ -174,6 +198,9 @@ class RolloutPolicy:
         _check_belief_input(self.config, belief)
         h = ((state - self.state_mean) / self.state_std).clamp(-self.clip, self.clip)
         if belief is not None:
+            if self.belief_mean is not None:
+                belief = ((belief - self.belief_mean) / self.belief_std).clamp(-self.clip,
+                                                                              self.clip)
             h = torch.cat([h, belief], dim=-1)
         last = len(self.weights) - 1
         for i, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):

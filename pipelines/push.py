@@ -30,6 +30,7 @@ from craft_data.hub import REPO_ID, is_dataset_root, resolve_dataset
 from craft_data.lerobot_io import open_dataset, silence_lerobot_logging
 from craft_model.checkpoint import CONFIG_NAME, WEIGHTS_NAME, checkpoint_dir, load_belief
 from pipelines.probe import METRICS, format_probe
+from pipelines.rl.checkpoints import ORACLE, ORACLE_LABEL
 from pipelines.run_dir import CHECKPOINTS
 
 EVAL_NAME = "eval.json"
@@ -81,6 +82,7 @@ def push(config: PushConfig) -> PushResult:
     """Send a dataset or a belief model to the hub; hub errors become one-line ValueErrors."""
     if config.kind == "dataset":
         return push_dataset(config.path, config.repo_id, config.private)
+    refuse_oracle(config.path)
     try:
         folder = build_model_folder(config.path, config.repo_id)
     except ValueError as e:
@@ -94,6 +96,18 @@ def push(config: PushConfig) -> PushResult:
     finally:
         shutil.rmtree(folder, ignore_errors=True)
     return PushResult("model", config.repo_id, url, files)
+
+
+def refuse_oracle(path: Path) -> None:
+    """An oracle's run (or one of its checkpoints) is never pushed: no belief, and its figures
+    are an upper bound, not a result."""
+    path = Path(path).resolve()
+    for run in (path, path.parent.parent):  # RUN, or RUN/checkpoints/step-N
+        config = run / "config.json"
+        if config.is_file() and _read_json(config).get("belief") == ORACLE:
+            raise ValueError(f"{run} is an {ORACLE_LABEL} run: its policy reads the hidden "
+                             "goal, an upper bound for research, and it holds no belief "
+                             "model; craft push sends belief models and datasets")
 
 
 def checkpoint_like(path: Path) -> bool:

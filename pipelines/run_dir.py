@@ -37,9 +37,15 @@ def check_same_settings(run: Path, asked: dict, keys: tuple[str, ...],
     """Refuse to resume ``run`` with settings (``keys`` of its config.json) other than its own.
 
     ``before``: what a key that an older run's config.json lacks meant then (a setting added
-    since, e.g. ``relabel`` False)."""
+    since, e.g. ``relabel`` False); for a table (a dict), what each of its keys meant. Both
+    sides are compared as JSON holds them (a tuple asked equals the list saved)."""
     config = json.loads((Path(run) / "config.json").read_text())
-    saved = {k: config.get(k, (before or {}).get(k)) for k in keys}
+    asked = json.loads(json.dumps(asked))
+    before = json.loads(json.dumps(before or {}))
+    saved = {k: config.get(k, before.get(k)) for k in keys}
+    for k in keys:
+        if isinstance(saved[k], dict) and isinstance(before.get(k), dict):
+            saved[k] = {**before[k], **saved[k]}
     differing = [k for k in keys if saved[k] != asked[k]]
     if differing:
         shown = ", ".join(f"{k} {saved[k]!r} (asked {asked[k]!r})" for k in differing)

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pipelines.rl.checkpoints import ORACLE, ORACLE_LABEL
+
 METRICS_FILE = "metrics.jsonl"
 CONFIG_FILE = "config.json"
 REPORT_FILE = "report.json"
@@ -168,6 +170,8 @@ def group_runs(records: Sequence[RunRecord]) -> list[RunGroup]:
     for g in groups:  # two configs whose names share the same stem stay apart
         if labels.count(g.label) > 1:
             g.label = "+".join(r.name for r in g.runs)
+        if g.runs[0].config.get("belief") == ORACLE:  # never mistaken for a result
+            g.label += f" [{ORACLE_LABEL}]"
     return groups
 
 

@@ -276,7 +276,30 @@ def test_official_figures_go_into_the_report(tiny_run, tmp_path):
     assert set(official) == {"success", "return", "task_success", "settings", "wall_s"}
     assert official["task_success"].keys() == {"reach-v3"}
     assert official["settings"]["max_episode_steps"] == 12
-    assert "metalearning_evaluation" in (tmp_path / "official" / "report.md").read_text()
+    markdown = (tmp_path / "official" / "report.md").read_text()
+    assert "metalearning_evaluation" in markdown
+    assert "(scored: episode 2 of each context)" in markdown
+
+
+def test_official_scores_the_last_episodes_of_the_trained_context(tiny_run, tmp_path):
+    """metaworld's default scores episodes 11-13; here the scored episodes end the n_H (2 in
+    this run) the policy was trained on, and a longer context is refused unless asked."""
+    scale = dict(num_evals=1, evaluation_episodes=1, meta_batch_size=1, total_tasks_per_cls=None)
+
+    def config(**changes):
+        return EvaluateConfig(out=tmp_path / "report", run=tiny_run, split="test",
+                              official=True, official_scale={**scale, **changes})
+
+    assert config().official_scale.adaptation_episodes == 1  # n_H 2 - 1 scored
+    assert config().official_scale.scored() == "episode 2"
+    with pytest.raises(ValueError, match="3 episodes of one context, more than the 2 the run "
+                                         "was trained on; pass --official-scale "
+                                         "allow_longer_context=true"):
+        config(adaptation_episodes=2)
+    assert config(adaptation_episodes=2, allow_longer_context=True
+                  ).official_scale.context_len(12) == 36
+    with pytest.raises(ValueError, match="3 scored episodes do not fit in the 2 episodes"):
+        config(evaluation_episodes=3)
 
 
 def bad_run_dirs(tiny_run, tmp_path):

@@ -37,20 +37,28 @@ def test_actor_critic_shapes_and_log_probs():
     assert plain.rollout_policy().act(state, None)[0].shape == (7, 4)
 
 
-@pytest.mark.parametrize("belief_dim", [0, 5])
-def test_rollout_policy_gives_the_agents_numbers(belief_dim):
+@pytest.mark.parametrize("belief_dim, preset", [(0, {}), (5, {}), (
+    5, {"normalize_belief": True, "std_range": (0.5, 1.5), "init_log_std": -1.0}), (
+    3, {"belief_input": "goal", "normalize_belief": True})])
+def test_rollout_policy_gives_the_agents_numbers(belief_dim, preset):
     """The fused pass (actor and critic side by side) equals the two networks, normalised
-    states included, and it is a snapshot: a later update does not reach it."""
+    states (and beliefs) and a clamped std included, and it is a snapshot: a later update does
+    not reach it."""
     torch.manual_seed(0)
     agent = ActorCritic(PolicyConfig(state_dim=39, action_dim=4, belief_dim=belief_dim,
-                                     hidden_layers=(32, 16)))
-    agent.state_norm.update(torch.randn(500, 39) * 3 + 1)
+                                     hidden_layers=(32, 16), **preset))
+    width = agent.config.input_dim
+    agent.update_input_norms(torch.randn(500, 39) * 3 + 1,
+                             torch.randn(500, width) * 2 - 1 if width else None)
     with torch.no_grad():  # non-trivial output layers (they start near zero)
         for p in agent.parameters():
             p.add_(0.1 * torch.randn_like(p))
     state = torch.randn(6, 39) * 3
-    belief = torch.randn(6, 2 * belief_dim) if belief_dim else None
+    belief = torch.randn(6, width) if belief_dim else None
     policy = agent.rollout_policy()
+    if "std_range" in preset:  # exp(-1) = 0.37, clamped up to 0.5
+        assert torch.all(policy.std == 0.5)
+        assert torch.all(agent.distribution(state[:1], belief[:1]).stddev == 0.5)
     mean, _, value = policy.act(state, belief, deterministic=True)
     dist = agent.distribution(state, belief)
     torch.testing.assert_close(mean, dist.mean.detach(), atol=1e-6, rtol=1e-5)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
@@ -75,3 +76,60 @@ def test_config_rejects_nonsense():
         PPOConfig(gamma=1.5)
     with pytest.raises(ValueError, match="clip must be positive"):
         PPOConfig(clip=0)
+    with pytest.raises(ValueError, match="unknown PPO preset 'cleanrl'; valid: craft, sdvt"):
+        PPOConfig(preset="cleanrl")
+    with pytest.raises(ValueError, match="value_loss must be one of mse, clipped_huber"):
+        PPOConfig(value_loss="huber")
+    with pytest.raises(ValueError, match="std_range must be"):
+        PPOConfig(std_range=(1.5, 0.5))
+
+
+def test_presets_fill_what_is_not_given():
+    craft, sdvt = PPOConfig(), PPOConfig(preset="sdvt")
+    assert (craft.update_epochs, craft.value_loss, craft.adam_eps, craft.std_range,
+            craft.normalize_belief) == (2, "mse", 1e-5, (), False)
+    assert (sdvt.update_epochs, sdvt.value_loss, sdvt.adam_eps, sdvt.std_range,
+            sdvt.normalize_belief) == (5, "clipped_huber", 1e-8, (0.5, 1.5), True)
+    # the paper's table is the same in both
+    for name in ("lr", "gamma", "gae_lambda", "clip", "entropy_coef", "num_minibatches"):
+        assert getattr(craft, name) == getattr(sdvt, name)
+    assert PPOConfig(preset="sdvt", update_epochs=3).update_epochs == 3  # a flag beats it
+
+
+def test_clipped_huber_value_loss_by_hand():
+    config = PPOConfig(preset="sdvt", clip=0.1)
+    old = torch.tensor([0.0, 1.0, 2.0])
+    new = torch.tensor([0.5, 1.05, 4.0])
+    returns = torch.tensor([0.3, 3.0, 2.5])
+    out = ppo_losses(torch.zeros(3), torch.zeros(3), torch.ones(3), new, returns,
+                     torch.zeros(3), config, old_values=old)
+
+    def huber(x):
+        return 0.5 * x * x if abs(x) < 1 else abs(x) - 0.5
+
+    # sample 0: |0.5-0.3| vs clipped 0.1: |0.1-0.3|; 1: inside the clip; 2: 4.0 -> 2.1
+    per_sample = [max(huber(0.2), huber(-0.2)), huber(1.05 - 3.0),
+                  max(huber(1.5), huber(2.1 - 2.5))]
+    assert out["value_loss"].item() == pytest.approx(0.5 * sum(per_sample) / 3)
+    with pytest.raises(ValueError, match="needs the rollout's values"):
+        ppo_losses(torch.zeros(3), torch.zeros(3), torch.ones(3), new, returns, torch.zeros(3),
+                   config)
+
+
+def test_a_run_from_before_the_presets_resumes_as_the_craft_preset(tmp_path):
+    from pipelines.rl.finetune import RESUME_BEFORE, RESUME_IDENTITY, FinetuneConfig
+    from pipelines.run_dir import check_same_settings
+
+    config = FinetuneConfig(out=tmp_path, belief="none", frames=48, num_envs=2,
+                            episodes_per_meta=2, max_steps=12)
+    old = config.to_json()
+    old["ppo"] = {k: v for k, v in old["ppo"].items()
+                  if k not in ("preset", "value_loss", "adam_eps", "std_range",
+                               "normalize_belief")}
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    check_same_settings(tmp_path, config.to_json(), RESUME_IDENTITY, RESUME_BEFORE)
+    sdvt = FinetuneConfig(out=tmp_path, belief="none", frames=48, num_envs=2,
+                          episodes_per_meta=2, max_steps=12, ppo={"preset": "sdvt"})
+    with pytest.raises(ValueError, match="other settings: ppo"):
+        check_same_settings(tmp_path, sdvt.to_json(), RESUME_IDENTITY, RESUME_BEFORE)
+

@@ -23,6 +23,21 @@ from pipelines.training import TRAINER_STATE
 
 POLICY_WEIGHTS = "policy.safetensors"
 POLICY_CONFIG = "policy_config.json"
+# ``--belief oracle``: the hidden goal in place of a belief, an upper bound for research, never
+# a result; what every report, plot and table calls it
+ORACLE = "oracle"
+ORACLE_LABEL = "oracle (goal given)"
+
+
+def reads_belief(policy_config: dict) -> bool:
+    """Whether a policy (its ``policy_config.json``) takes a belief model's (mu, sigma): not
+    a plain policy, nor an oracle's, which reads the goal."""
+    return bool(policy_config.get("belief_dim", 0)) and (
+        policy_config.get("belief_input", "belief") == "belief")
+
+
+def is_oracle(policy_config: dict) -> bool:
+    return policy_config.get("belief_input") == "goal"
 
 
 @dataclass
@@ -90,7 +105,7 @@ def load_policy(run: Path, device: torch.device) -> tuple[ActorCritic, BeliefMod
     config = PolicyConfig(**json.loads((checkpoint / POLICY_CONFIG).read_text()))
     agent = ActorCritic(config)
     agent.load_state_dict(load_file(str(checkpoint / POLICY_WEIGHTS)))
-    belief = load_belief(checkpoint, device=device) if config.belief_dim else None
+    belief = load_belief(checkpoint, device=device) if reads_belief(asdict(config)) else None
     if belief is not None and belief.config.latent_dim != config.belief_dim:
         raise ValueError(f"{run}: the policy takes a {config.belief_dim}-d belief, the belief "
                          f"gives {belief.config.latent_dim}")

@@ -44,7 +44,14 @@ from pipelines.cluster import check_backend, env_workers, make_vector_env
 from pipelines.config_file import check_at_least
 from pipelines.output_lock import locks_output
 from pipelines.progress import FrameProgress
-from pipelines.rl.checkpoints import POLICY_CONFIG, POLICY_WEIGHTS, load_policy
+from pipelines.rl.checkpoints import (
+    ORACLE_LABEL,
+    POLICY_CONFIG,
+    POLICY_WEIGHTS,
+    is_oracle,
+    load_policy,
+    reads_belief,
+)
 from pipelines.rl.official import METAWORLD_HORIZON, OfficialScale, official_evaluation
 from pipelines.rl.report import format_report
 from pipelines.rl.rollout import (
@@ -151,6 +158,13 @@ class EvaluateConfig:
             raise ValueError("--official cannot score --agent scripted: the scripted policies "
                              "need the hidden goal, which metaworld's evaluation envs do not "
                              "show")
+        if self.run is not None and is_oracle(policy_meta(self.run)):
+            raise ValueError(f"--official cannot score {self.run}, an {ORACLE_LABEL} run: it "
+                             "reads the hidden goal, which metaworld's evaluation envs do not "
+                             "show, and an oracle is an upper bound for research, never a "
+                             "result to report as one")
+        self.official_scale.within(self.run_config.get("episodes_per_meta",
+                                                       self.episodes_per_meta))
         if self.max_steps > METAWORLD_HORIZON:
             raise ValueError(f"--official: metaworld's envs end every episode at "
                              f"{METAWORLD_HORIZON} steps; --max-steps {self.max_steps} is more")
@@ -199,7 +213,7 @@ def check_run(run: Path) -> dict:
     if policy.get("action_dim") != ACTION_DIM:
         raise ValueError(f"{run}'s policy gives {policy.get('action_dim')}-d actions; "
                          f"MetaWorld actions are {ACTION_DIM}-d")
-    if policy.get("belief_dim", 0):
+    if reads_belief(policy):
         belief = _belief_meta(checkpoint)
         if belief.get("state_dim") != STATE_DIM:
             raise ValueError(f"{run}'s belief reads {belief.get('state_dim')}-d states; "
@@ -218,10 +232,15 @@ def _belief_meta(checkpoint: Path) -> dict:
         raise ValueError(f"{path} is not a belief checkpoint config: {e}") from None
 
 
+def policy_meta(run: Path) -> dict:
+    """The run's last ``policy_config.json`` (``check_run`` has read it once)."""
+    return json.loads((last_checkpoint(run) / POLICY_CONFIG).read_text())
+
+
 def check_context(run: Path, tokens: int, what: str) -> None:
     checkpoint = last_checkpoint(run)
-    policy = json.loads((checkpoint / POLICY_CONFIG).read_text())
-    if policy.get("belief_dim", 0):
+    policy = policy_meta(run)
+    if reads_belief(policy):
         limit = _belief_meta(checkpoint).get("max_context_len", 0)
         if tokens > limit:
             raise ValueError(f"{what} is {tokens} tokens, more than {run}'s belief reads "
@@ -296,7 +315,7 @@ def check_belief_held_out(config: EvaluateConfig, tasks: list[TaskVariations]) -
     if config.run is None:
         return None
     checkpoint = last_checkpoint(config.run)
-    if not json.loads((checkpoint / POLICY_CONFIG).read_text()).get("belief_dim", 0):
+    if not reads_belief(policy_meta(config.run)):
         return None
     return check_held_out(checkpoint_record(checkpoint), tasks, config.allow_seen_tasks,
                           "craft evaluate")
@@ -308,6 +327,8 @@ def checkpoint_info(config: EvaluateConfig) -> dict:
         return {}
     checkpoint = last_checkpoint(config.run)
     info: dict = {"checkpoint": checkpoint.name}
+    if is_oracle(policy_meta(config.run)):
+        info["oracle"] = True  # the hidden goal in place of a belief: an upper bound
     if (checkpoint / TRAINER_STATE).is_file():
         state = torch.load(checkpoint / TRAINER_STATE, map_location="cpu", weights_only=True)
         info["trained_frames"] = int(state["frames"])

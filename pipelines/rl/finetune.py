@@ -30,6 +30,7 @@ import torch
 
 from craft_data.benchmarks import (
     ACTION_DIM,
+    GOAL_DIM,
     STATE_DIM,
     VARIATIONS_PER_TASK,
     TaskVariations,
@@ -51,9 +52,9 @@ from pipelines.rl.belief_updates import (
     elbo_updates,
     set_normalization_from,
 )
-from pipelines.rl.checkpoints import Learner, restore_checkpoint, save_checkpoint
+from pipelines.rl.checkpoints import ORACLE, Learner, restore_checkpoint, save_checkpoint
 from pipelines.rl.experience import Experience, rebuild_buffer
-from pipelines.rl.ppo import PPOConfig, ReturnScaler, ppo_step
+from pipelines.rl.ppo import PPO_PRESETS, PPOConfig, ReturnScaler, ppo_step
 from pipelines.rl.rollout import PolicyActor, Rollout, kv_dtype, play, torch_threads
 from pipelines.rl.scoring import evaluate_policy
 from pipelines.run_dir import (
@@ -67,12 +68,14 @@ from pipelines.seen_tasks import check_held_out, with_online_training
 from pipelines.tracking import open_tracker, require_wandb
 from pipelines.training import resolve_device
 
-BELIEFS = (*MODEL_TYPES, "none")
+BELIEFS = (*MODEL_TYPES, "none", ORACLE)
 BELIEF_MODES = ("frozen", "finetune", "scratch")
+
+
 @dataclass
 class FinetuneConfig:
     out: Path  # the run directory
-    belief: str = "craft"  # craft, craft-sd, gru, varibad, or none (plain PPO)
+    belief: str = "craft"  # craft, craft-sd, gru, varibad, none (plain PPO) or oracle
     belief_init: str | None = None  # run dir, checkpoint dir or hub model id
     belief_mode: str = "scratch"  # frozen, finetune (pretrained + online ELBO), scratch
     benchmark: str = "ML10"  # ML10, ML45, MT50 or one task (ML1); training split only
@@ -113,16 +116,16 @@ class FinetuneConfig:
         if self.belief_mode not in BELIEF_MODES:
             raise ValueError(f"unknown --belief-mode {self.belief_mode!r}; valid: "
                              f"{', '.join(BELIEF_MODES)}")
-        if self.belief == "none":
+        if not self.has_belief_model:
             if self.belief_init:
-                raise ValueError("--belief none takes no --belief-init")
+                raise ValueError(f"--belief {self.belief} takes no --belief-init")
         elif self.belief_mode in ("frozen", "finetune") and not self.belief_init:
             raise ValueError(f"--belief-mode {self.belief_mode} needs pretrained weights: pass "
                              "--belief-init RUN (or use --belief-mode scratch)")
         elif self.belief_mode == "scratch" and self.belief_init:
             raise ValueError("--belief-mode scratch starts from random weights; drop "
                              "--belief-init, or use --belief-mode finetune or frozen")
-        if self.model and (self.belief == "none" or self.belief_init):
+        if self.model and (not self.has_belief_model or self.belief_init):
             raise ValueError("--model overrides apply to a belief built from scratch only")
         validate_benchmark(self.benchmark, "train")
         check_backend(self.backend, self.ray_address)
@@ -155,7 +158,11 @@ class FinetuneConfig:
 
     @property
     def learns_belief(self) -> bool:
-        return self.belief != "none" and self.belief_mode in ("finetune", "scratch")
+        return self.has_belief_model and self.belief_mode in ("finetune", "scratch")
+
+    @property
+    def has_belief_model(self) -> bool:
+        return self.belief not in ("none", ORACLE)
 
     @property
     def env_workers(self) -> int:
@@ -172,6 +179,8 @@ class FinetuneConfig:
 RESUME_IDENTITY = ("belief", "belief_init", "belief_mode", "benchmark", "variations",
                    "benchmark_seed", "num_envs", "episodes_per_meta", "max_steps", "seed",
                    "normalize_rewards", "ppo", "elbo", "model", "experience")
+# what runs from before the PPO presets trained with
+RESUME_BEFORE = {"ppo": {"preset": "craft", **PPO_PRESETS["craft"]}}
 
 
 def config_from(options: Mapping, file: str | os.PathLike | None = None) -> FinetuneConfig:
@@ -185,7 +194,7 @@ def config_from(options: Mapping, file: str | os.PathLike | None = None) -> Fine
 
 def prepare_belief(config: FinetuneConfig, device: torch.device) -> BeliefModel | None:
     """The run's belief (pretrained or fresh), checked against the benchmark before any env."""
-    if config.belief == "none":
+    if not config.has_belief_model:
         return None
     if config.belief_init:
         belief = load_belief(config.belief_init, expected_type=config.belief,
@@ -207,10 +216,19 @@ def prepare_belief(config: FinetuneConfig, device: torch.device) -> BeliefModel 
     return belief.eval()
 
 
-def build_agent(belief: BeliefModel | None) -> ActorCritic:
-    latent = 0 if belief is None else belief.config.latent_dim
+def build_agent(belief: BeliefModel | None, ppo: PPOConfig | None = None, oracle: bool = False
+                ) -> ActorCritic:
+    """The agent on the state and the belief's (mu, sigma), or (``oracle``) the hidden goal
+    through the same input; ``ppo``'s preset (default: the default one) decides its std clamp
+    and input normaliser."""
+    ppo = ppo or PPOConfig()
+    if oracle:
+        extra = {"belief_dim": GOAL_DIM, "belief_input": "goal"}
+    else:
+        extra = {"belief_dim": 0 if belief is None else belief.config.latent_dim}
     return ActorCritic(PolicyConfig(state_dim=STATE_DIM, action_dim=ACTION_DIM,
-                                    belief_dim=latent))
+                                    normalize_belief=ppo.normalize_belief,
+                                    std_range=ppo.std_range or None, **extra))
 
 
 def episode_stats(rollout: Rollout, episodes_per_meta: int) -> dict:
@@ -245,7 +263,7 @@ def experience_settings(config: FinetuneConfig) -> dict:
 def check_resumable(run: Path, config: FinetuneConfig) -> None:
     if last_checkpoint(run) is None:
         raise ValueError(f"{run} has no checkpoint to resume from")
-    check_same_settings(run, config.to_json(), RESUME_IDENTITY)
+    check_same_settings(run, config.to_json(), RESUME_IDENTITY, RESUME_BEFORE)
 
 
 def training_tasks(config: FinetuneConfig, split: str = "train") -> list[TaskVariations]:
@@ -314,9 +332,10 @@ def finetune(config: FinetuneConfig) -> Path:
     silence_lerobot_logging()
     tasks = training_tasks(config)
     held_out = record_training(config, belief, tasks)
-    agent = build_agent(belief).to(device)
+    agent = build_agent(belief, config.ppo, oracle=config.belief == ORACLE).to(device)
     learner = Learner(
-        agent=agent, optimizer=torch.optim.Adam(agent.parameters(), lr=config.ppo.lr, eps=1e-5),
+        agent=agent, optimizer=torch.optim.Adam(agent.parameters(), lr=config.ppo.lr,
+                                                eps=config.ppo.adam_eps),
         belief=belief,
         belief_optimizer=torch.optim.Adam(belief.parameters(), lr=config.elbo.lr)
         if config.learns_belief else None,
@@ -394,7 +413,9 @@ def _train(config: FinetuneConfig, run: Path, learner: Learner, venv: MetaVector
             losses = ppo_step(agent, learner.optimizer, rollout, learner.scaler, config.ppo,
                               device, learner.generator)
             # after the update, so that the update saw the inputs the rollout acted on
-            agent.state_norm.update(torch.from_numpy(rollout.states).to(device))
+            agent.update_input_norms(torch.from_numpy(rollout.states).to(device),
+                                     None if rollout.beliefs is None
+                                     else torch.from_numpy(rollout.beliefs).to(device))
             ppo_s = time.perf_counter() - tick
 
             tick = time.perf_counter()

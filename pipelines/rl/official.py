@@ -20,32 +20,66 @@ RECURRENT_REWARD = STATE_DIM + ACTION_DIM
 
 @dataclass
 class OfficialScale:
-    """``metalearning_evaluation``'s arguments (its defaults: 10 evaluations of fresh test
-    variations, 10 adaptation episodes, then 3 scored episodes that end at success) and the
-    vector env's size. metaworld spreads ``total_tasks_per_cls`` variations of each test task
-    over ``meta_batch_size`` environments and asserts that they divide evenly."""
+    """``metalearning_evaluation``'s arguments and the vector env's size: ``num_evals``
+    evaluations of fresh test variations, each one context of ``adaptation_episodes`` episodes
+    and then ``evaluation_episodes`` scored ones that end at success. metaworld's default of 10
+    adaptation episodes puts the 3 scored ones at episodes 11-13, past the n_H = 10 a belief
+    and policy are trained on; here the default (None) is n_H - ``evaluation_episodes``, so
+    that the scored episodes are the trained context's last, and a longer context is refused
+    unless ``allow_longer_context``. metaworld spreads ``total_tasks_per_cls`` variations of
+    each test task over ``meta_batch_size`` environments and asserts that they divide evenly."""
 
     num_evals: int = 10
-    adaptation_episodes: int = 10
+    adaptation_episodes: int | None = None  # None: the trained n_H - evaluation_episodes
     evaluation_episodes: int = 3
     meta_batch_size: int = 20  # environments, a multiple of the number of test tasks
     total_tasks_per_cls: int | None = 40  # metaworld's default 50 does not split over 20 envs
+    allow_longer_context: bool = False  # score past the episodes the run was trained on
 
     def __post_init__(self) -> None:
-        for name in ("num_evals", "adaptation_episodes", "evaluation_episodes",
-                     "meta_batch_size"):
+        for name in ("num_evals", "evaluation_episodes", "meta_batch_size"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"--official-scale {name} must be an integer >= 1, "
                                  f"got {getattr(self, name)!r}")
+        if self.adaptation_episodes is not None and (
+                not isinstance(self.adaptation_episodes, int) or self.adaptation_episodes < 0):
+            raise ValueError(f"--official-scale adaptation_episodes must be an integer >= 0, "
+                             f"got {self.adaptation_episodes!r}")
         if self.total_tasks_per_cls is not None and not (
                 1 <= self.total_tasks_per_cls <= VARIATIONS_PER_TASK):
             raise ValueError(f"--official-scale total_tasks_per_cls must be in "
                              f"1..{VARIATIONS_PER_TASK}, got {self.total_tasks_per_cls}")
 
+    def within(self, trained_episodes: int) -> None:
+        """Set the default adaptation episodes for a run trained on meta-episodes of
+        ``trained_episodes`` episodes, and refuse a longer context unless asked."""
+        if self.adaptation_episodes is None:
+            if trained_episodes < self.evaluation_episodes:
+                raise ValueError(f"--official: {self.evaluation_episodes} scored episodes do "
+                                 f"not fit in the {trained_episodes} episodes of a trained "
+                                 "meta-episode; lower --official-scale evaluation_episodes")
+            self.adaptation_episodes = trained_episodes - self.evaluation_episodes
+        if self.episodes > trained_episodes and not self.allow_longer_context:
+            raise ValueError(f"--official: {self.adaptation_episodes} adaptation + "
+                             f"{self.evaluation_episodes} scored episodes are {self.episodes} "
+                             f"episodes of one context, more than the {trained_episodes} the "
+                             "run was trained on; pass --official-scale "
+                             "allow_longer_context=true to score past them")
+
+    @property
+    def episodes(self) -> int:
+        return self.adaptation_episodes + self.evaluation_episodes
+
+    def scored(self) -> str:
+        """Which episodes of each context are scored, as report.md says it."""
+        first = self.adaptation_episodes + 1
+        return f"episodes {first}-{self.episodes}" if self.evaluation_episodes > 1 \
+            else f"episode {first}"
+
     def context_len(self, max_steps: int) -> int:
         """The most tokens one environment's context reaches: every scored episode can last
         H steps, and the scoring stops once each task has its episodes."""
-        return (self.adaptation_episodes + self.evaluation_episodes) * max_steps
+        return self.episodes * max_steps
 
 
 class OfficialAdapter:

@@ -12,30 +12,66 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from craft_model.modeling_policy import ActorCritic, RunningNorm
 from pipelines.rl.rollout import Rollout
 
+VALUE_LOSSES = ("mse", "clipped_huber")
+# What the paper's table leaves open, as two named presets (``--ppo preset=NAME``):
+PPO_PRESETS: dict[str, dict] = {
+    # this project's first settings: 2 epochs as VariBAD's MuJoCo configs
+    # (lmzintgraf/varibad, config/mujoco), an unclipped squared-error value loss and Adam eps
+    # 1e-5 as cleanrl's ppo_continuous_action, the std free, the belief input raw
+    "craft": {"update_epochs": 2, "value_loss": "mse", "adam_eps": 1e-5, "std_range": (),
+              "normalize_belief": False},
+    # SDVT's ML-10 configs (suyoung-lee/SDVT, config/ml10/args_ml10_VariBAD.py and
+    # args_ml10_SDVT.py): 5 epochs, the clipped Huber value loss, Adam eps 1e-8, the std
+    # clamped to [0.5, 1.5], the latent normalised as the state is
+    "sdvt": {"update_epochs": 5, "value_loss": "clipped_huber", "adam_eps": 1e-8,
+             "std_range": (0.5, 1.5), "normalize_belief": True},
+}
+
 
 @dataclass
 class PPOConfig:
-    """The paper's PPO settings (Table "... RL Hyperparameters"), plus what it leaves open."""
+    """The paper's PPO settings (Table "... RL Hyperparameters"), plus what it leaves open:
+    the fields after ``num_minibatches`` left None take ``preset``'s values."""
 
+    preset: str = "craft"
     lr: float = 7e-4
     gamma: float = 0.99
     gae_lambda: float = 0.9  # the table's tau
     clip: float = 0.1
     entropy_coef: float = 1e-3
     num_minibatches: int = 10
-    # Not in the paper's table: VariBAD's and SDVT's PPO defaults for MetaWorld.
-    update_epochs: int = 2
+    update_epochs: int | None = None
+    value_loss: str | None = None  # mse, or clipped_huber (clipped by ``clip`` around V_old)
+    adam_eps: float | None = None
+    std_range: tuple[float, ...] | None = None  # the action std clamped to (low, high); ()
+    normalize_belief: bool | None = None  # the belief input through a running normaliser
     value_coef: float = 0.5
     max_grad_norm: float = 0.5
     normalize_advantages: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("lr", "clip", "num_minibatches", "update_epochs", "max_grad_norm"):
+        if self.preset not in PPO_PRESETS:
+            raise ValueError(f"unknown PPO preset {self.preset!r}; valid: "
+                             f"{', '.join(PPO_PRESETS)}")
+        for name, value in PPO_PRESETS[self.preset].items():
+            if getattr(self, name) is None:
+                setattr(self, name, value)
+        self.std_range = tuple(self.std_range)
+        if self.std_range and not (len(self.std_range) == 2
+                                   and 0 < self.std_range[0] <= self.std_range[1]):
+            raise ValueError(f"PPO std_range must be () or (low, high) with 0 < low <= high, "
+                             f"got {self.std_range}")
+        if self.value_loss not in VALUE_LOSSES:
+            raise ValueError(f"PPO value_loss must be one of {', '.join(VALUE_LOSSES)}, got "
+                             f"{self.value_loss!r}")
+        for name in ("lr", "clip", "num_minibatches", "update_epochs", "max_grad_norm",
+                     "adam_eps"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PPO {name} must be positive, got {getattr(self, name)}")
         for name in ("gamma", "gae_lambda"):
@@ -66,22 +102,37 @@ def generalized_advantages(rewards: Tensor, values: Tensor, next_values: Tensor,
     return advantages, advantages + values
 
 
+def value_loss(new_values: Tensor, old_values: Tensor | None, returns: Tensor,
+               config: PPOConfig) -> Tensor:
+    """``mse``: 0.5 (V - R)^2. ``clipped_huber`` (VariBAD's and SDVT's): the larger of the
+    Huber losses of V and of V_old + clip(V - V_old, +-clip), halved."""
+    if config.value_loss == "mse":
+        return 0.5 * (new_values - returns).pow(2).mean()
+    if old_values is None:
+        raise ValueError("the clipped value loss needs the rollout's values (old_values)")
+    clipped = old_values + (new_values - old_values).clamp(-config.clip, config.clip)
+    return 0.5 * torch.max(F.smooth_l1_loss(new_values, returns, reduction="none"),
+                           F.smooth_l1_loss(clipped, returns, reduction="none")).mean()
+
+
 def ppo_losses(new_logprob: Tensor, old_logprob: Tensor, advantages: Tensor, new_values: Tensor,
-               returns: Tensor, entropy: Tensor, config: PPOConfig) -> dict[str, Tensor]:
-    """The clipped surrogate, the value loss and the entropy bonus of one minibatch."""
+               returns: Tensor, entropy: Tensor, config: PPOConfig,
+               old_values: Tensor | None = None) -> dict[str, Tensor]:
+    """The clipped surrogate, the value loss and the entropy bonus of one minibatch
+    (``old_values``: the rollout's V, for the clipped value loss)."""
     if config.normalize_advantages and advantages.numel() > 1:
         advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
     ratio = torch.exp(new_logprob - old_logprob)
     surrogate = torch.max(-advantages * ratio,
                           -advantages * ratio.clamp(1 - config.clip, 1 + config.clip))
     policy_loss = surrogate.mean()
-    value_loss = 0.5 * (new_values - returns).pow(2).mean()
+    v_loss = value_loss(new_values, old_values, returns, config)
     entropy_bonus = entropy.mean()
-    loss = policy_loss + config.value_coef * value_loss - config.entropy_coef * entropy_bonus
+    loss = policy_loss + config.value_coef * v_loss - config.entropy_coef * entropy_bonus
     with torch.no_grad():
         clip_fraction = ((ratio - 1).abs() > config.clip).float().mean()
         approx_kl = ((ratio - 1) - (new_logprob - old_logprob)).mean()
-    return {"loss": loss, "policy_loss": policy_loss, "value_loss": value_loss,
+    return {"loss": loss, "policy_loss": policy_loss, "value_loss": v_loss,
             "entropy": entropy_bonus, "clip_fraction": clip_fraction, "approx_kl": approx_kl}
 
 
@@ -110,8 +161,8 @@ class ReturnScaler(nn.Module):
 
 def ppo_update(agent: ActorCritic, optimizer: torch.optim.Optimizer, config: PPOConfig,
                states: Tensor, beliefs: Tensor | None, actions: Tensor, logprobs: Tensor,
-               advantages: Tensor, returns: Tensor, generator: torch.Generator | None = None
-               ) -> dict[str, float]:
+               advantages: Tensor, returns: Tensor, generator: torch.Generator | None = None,
+               old_values: Tensor | None = None) -> dict[str, float]:
     """``update_epochs`` passes over the flattened rollout in ``num_minibatches`` minibatches.
 
     Inputs are (M, ...) with M = T x N samples; ``beliefs`` are the (mu, sigma) the policy
@@ -127,7 +178,8 @@ def ppo_update(agent: ActorCritic, optimizer: torch.optim.Optimizer, config: PPO
             belief = None if beliefs is None else beliefs[idx].detach()
             new_logprob, entropy, value = agent.evaluate(states[idx], belief, actions[idx])
             losses = ppo_losses(new_logprob, logprobs[idx], advantages[idx], value,
-                                returns[idx], entropy, config)
+                                returns[idx], entropy, config,
+                                None if old_values is None else old_values[idx])
             optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()
             nn.utils.clip_grad_norm_(agent.parameters(), config.max_grad_norm)
@@ -161,4 +213,4 @@ def ppo_step(agent: ActorCritic, optimizer: torch.optim.Optimizer, rollout: Roll
     return ppo_update(agent, optimizer, config, tensor(rollout.states).reshape(T * N, -1),
                       beliefs, tensor(rollout.actions).reshape(T * N, -1),
                       tensor(rollout.logprobs).reshape(-1), advantages.reshape(-1),
-                      returns.reshape(-1), generator)
+                      returns.reshape(-1), generator, values.reshape(-1))

@@ -3,6 +3,8 @@ beside this evaluation's, the final-episode gains, and metaworld's own figures w
 
 from __future__ import annotations
 
+from pipelines.rl.checkpoints import ORACLE_LABEL
+from pipelines.rl.official import OfficialScale
 from pipelines.seen_tasks import UNKNOWN
 
 # The paper's CRAFT column, copied from its tables tab:meta-return and tab:meta-success
@@ -42,9 +44,21 @@ AVERAGE_ROWS = {"train": "Train Avg.", "test": "Test Avg.", "total": "Total Avg.
 
 def _subject(config: dict) -> str:
     if config["agent"] == "policy":
-        return f"`{config['run']}` ({config.get('checkpoint', 'checkpoints/last')})"
+        run = f"`{config['run']}` ({config.get('checkpoint', 'checkpoints/last')})"
+        if config.get("oracle"):
+            run += (f", **{ORACLE_LABEL}**: its policy reads the hidden goal in place of a "
+                    "belief, an upper bound for research, not a result")
+        return run
     return {"scripted": "scripted policies shown the hidden goal (upper bound)",
             "random": "uniform random actions (lower bound)"}[config["agent"]]
+
+
+def _acting(config: dict) -> str:
+    if config["agent"] != "policy":
+        return ""
+    if config.get("oracle"):
+        return "; mean action, the goal given at every step"
+    return "; mean action, the belief carried over the meta-episode"
 
 
 def _table(report: dict, metric: str, paper: dict[str, str], digits: int) -> list[str]:
@@ -96,8 +110,7 @@ def format_report(report: dict) -> str:
         f"episodes of H = {config['max_steps']} steps per variation, the first "
         f"{config['variations']} variations of each task (benchmark seed "
         f"{config['benchmark_seed']}, seed {config['seed']})"
-        + ("; mean action, the belief carried over the meta-episode" if config["agent"] == "policy"
-           else "") + ". Cells: mean ± std over the variations.", ""]
+        + _acting(config) + ". Cells: mean ± std over the variations.", ""]
     lines += held_out_lines(report.get("held_out"))
     if config["benchmark"] == "ML10":
         lines += ["The CRAFT column is the paper's figures (its tables *Return comparison* and "
@@ -122,11 +135,13 @@ def format_report(report: dict) -> str:
     if "official" in report:
         official = report["official"]
         s = official["settings"]
+        scale = OfficialScale(**{k: s[k] for k in OfficialScale.__dataclass_fields__ if k in s})
         lines += ["", "## metaworld.evaluation.metalearning_evaluation (test split)", "",
                   f"{s['num_evals']} evaluations x {s['meta_batch_size']} envs: "
                   f"{s['adaptation_episodes']} adaptation episodes, then "
-                  f"{s['evaluation_episodes']} scored episodes that end at success; episodes "
-                  f"of at most {s['max_episode_steps']} steps.", "",
+                  f"{s['evaluation_episodes']} scored episodes that end at success (scored: "
+                  f"{scale.scored()} of each context); episodes of at most "
+                  f"{s['max_episode_steps']} steps.", "",
                   f"Success rate **{official['success']:.3f}**, mean return "
                   f"**{official['return']:.1f}**.", "", "| Task | success |", "|---|---|",
                   *[f"| {k} | {v:.3f} |" for k, v in official["task_success"].items()]]

@@ -134,7 +134,7 @@ class Actor(Protocol):
         """What the step gave: the reward of arriving at the next states, whether they start
         an episode, and the actions executed (None where the scripted policies acted)."""
 
-    def bootstrap(self, states: np.ndarray) -> np.ndarray | None:
+    def bootstrap(self, states: np.ndarray, goals: np.ndarray) -> np.ndarray | None:
         """A policy's V of the states the meta-episode stopped in (its end is a truncation);
         None for an actor without a critic."""
 
@@ -143,24 +143,32 @@ class PolicyActor:
     """An :class:`ActorCritic` and its belief (stepped once per frame, before acting), frozen:
     with ``sample`` the actions a learner explores with (drawn from the policy), without its
     mean action; either way with their log-probs, values and the truncation's bootstrap value
-    (they cost next to nothing beside the step)."""
+    (they cost next to nothing beside the step). An oracle's agent (``belief_input`` "goal")
+    reads the hidden goal where the belief would go, and needs the goals ``play`` passes."""
 
     def __init__(self, agent: ActorCritic, belief: BeliefModel | None, device: torch.device,
                  kv_dtype: torch.dtype | None = None, sample: bool = False) -> None:
         self.agent, self.belief, self.device = agent, belief, device
         self.kv_dtype, self.sample = kv_dtype, sample
+        self.oracle = agent.config.belief_input == "goal"
+        if self.oracle and belief is not None:
+            raise ValueError("an oracle's agent reads the goal, not a belief: pass no belief")
 
     def begin(self, n: int, seeds: list[int] | None) -> None:
         if self.belief is not None:  # a new context per meta-episode
             self.tracker = BeliefTracker(self.belief, n, self.device, self.kv_dtype)
         self.policy = self.agent.rollout_policy()  # the agent as it is now
 
-    def _belief(self, s: torch.Tensor) -> torch.Tensor | None:
+    def _belief(self, s: torch.Tensor, goals: np.ndarray | None) -> torch.Tensor | None:
+        if self.oracle:
+            if goals is None:
+                raise ValueError("an oracle acts on the hidden goal, and none is known here")
+            return torch.from_numpy(np.ascontiguousarray(goals, np.float32)).to(self.device)
         return None if self.belief is None else self.tracker.step(s)
 
     def act(self, states: np.ndarray, goals: np.ndarray | None) -> Decision:
         s = torch.from_numpy(np.ascontiguousarray(states, np.float32)).to(self.device)
-        b = self._belief(s)
+        b = self._belief(s, goals)
         action, logprob, value = self.policy.act(s, b, deterministic=not self.sample)
         return Decision(action.cpu().numpy(), logprob.cpu().numpy(), value.cpu().numpy(),
                         None if b is None else b.cpu().numpy())
@@ -170,11 +178,11 @@ class PolicyActor:
         if self.belief is not None:
             self.tracker.observe(rewards, episode_ends, executed)
 
-    def bootstrap(self, states: np.ndarray) -> np.ndarray:
+    def bootstrap(self, states: np.ndarray, goals: np.ndarray) -> np.ndarray:
         s = torch.from_numpy(np.ascontiguousarray(states, np.float32)).to(self.device)
         if self.belief is not None:  # s_T is no new episode
             self.tracker.reset = torch.zeros_like(self.tracker.reset)
-        b = self._belief(s)
+        b = self._belief(s, goals)
         with torch.no_grad():
             return self.agent.value(s, b).cpu().numpy()
 
@@ -199,7 +207,7 @@ class ScriptedActor:
                 executed: np.ndarray | None) -> None:
         pass
 
-    def bootstrap(self, states: np.ndarray) -> None:
+    def bootstrap(self, states: np.ndarray, goals: np.ndarray) -> None:
         return None
 
 
@@ -220,7 +228,7 @@ class RandomActor:
                 executed: np.ndarray | None) -> None:
         pass
 
-    def bootstrap(self, states: np.ndarray) -> None:
+    def bootstrap(self, states: np.ndarray, goals: np.ndarray) -> None:
         return None
 
 
@@ -313,7 +321,8 @@ def play(venv: MetaVectorEnv, actor: Actor, assignments: list[Assignment] | None
         actors[g].observe(step.reward, step.episode_end, executed)
 
     pipelined_steps(venv, T, groups, obs, act, observe)
-    bootstrap = [a.bootstrap(final_obs[envs]) for a, envs in zip(actors, groups, strict=True)]
+    bootstrap = [a.bootstrap(final_obs[envs], venv.goals[envs])
+                 for a, envs in zip(actors, groups, strict=True)]
     bootstrap_value = None
     if all(b is not None for b in bootstrap):
         bootstrap_value = np.empty(N, np.float32)
