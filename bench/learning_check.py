@@ -1,24 +1,32 @@
-"""Does a pretrained, frozen CRAFT belief help PPO where only the reward reveals the task?
+"""Does a pretrained belief help PPO adapt where only the reward reveals the task, and how much
+of what a perfect belief would give does it give?
 
-    python bench/learning_check.py --out runs/learning-check [--frames 500000] [--seed 0]
-        [--ppo-seeds 0 1]
+    python bench/learning_check.py --out runs/learning-check [--tasks reach-v3 push-v3]
+        [--systems none oracle craft-frozen craft-finetune gru-frozen] [--ppo-seeds 0 1 2]
+        [--frames 500000] [--ppo-preset craft] [--jobs 2] [--doc docs/learning_check.md]
 
-ML1 ``reach-v3``: MetaWorld's ML benchmarks hide the goal (it is zeroed in the observation),
-so a policy can find it only through the rewards. The script
+ML1 tasks with the goal hidden (MetaWorld's ML benchmarks zero it in the observation), so a
+policy can find it only through the rewards. For each task the script
 
-1. collects scripted ``reach-v3`` meta-episodes (50 training variations, 3 episodes of
-   ``--max-steps``; action noise 0, 0.5, 1, 2, cycled) and uniform-random ones,
-2. pretrains ``craft`` on both (``craft pretrain``),
-3. runs ``craft finetune`` twice at once, same frames, seeds and environments:
-   ``--belief none`` and ``--belief craft --belief-mode frozen``, for each of ``--ppo-seeds``
-   (the data and the pretrained belief are those of ``--seed``; new PPO seeds reuse them),
-4. prints both learning curves (means over the PPO seeds) and their end points (the mean of the
-   last ``--tail`` updates), per seed and averaged: return, success, final-episode return and
-   R_f - mean R.
+1. collects scripted meta-episodes of the ML1 training variations (50, ``--episodes-per-meta``
+   episodes of ``--max-steps``; action noise 0, 0.5, 1, 2, cycled) and uniform-random ones,
+2. pretrains ``craft`` and ``gru`` on both with ``craft pretrain``'s default recipe,
+3. trains every system of ``--systems`` for each of ``--ppo-seeds``, the same frames and
+   environments for all, ``--jobs`` runs at a time (one core each): ``none`` (plain PPO on the
+   state), ``oracle`` (the hidden goal in place of a belief: the ceiling), ``craft-frozen`` and
+   ``gru-frozen`` (the pretrained beliefs, frozen) and ``craft-finetune`` (pretrained, then
+   its online ELBO),
+4. scores every run with ``craft evaluate --split test``: the ML1 test variations, goals never
+   trained on, mean action, one meta-episode of n_H episodes per variation,
+5. prints, and writes to ``OUT/learning_check.md`` (and ``--doc``), per task and system the
+   mean and std over seeds of success, return, final-episode success S_f and return R_f,
+   R_f - mean R and S_f - mean S, and ``gap closed`` = (system - none) / (oracle - none) on S_f;
+   the same end points of the training curves (the last ``--tail`` updates); and the bars,
+6. draws the learning curves with ``craft plot`` (mean and one-std band over seeds) into
+   ``OUT/TASK/plots``.
 
-Each step is skipped when its output already exists, so the script resumes. Goal:
-``craft`` ends with a higher return and success than ``none``, and its final-episode return is
-above its mean episode return.
+Every step is skipped when its output exists, so the script resumes (a killed finetune run
+continues with ``--resume``).
 """
 
 from __future__ import annotations
@@ -26,6 +34,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import subprocess
 import sys
 import time
@@ -34,124 +43,240 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+SYSTEMS = {
+    "none": ["--belief", "none"],
+    "oracle": ["--belief", "oracle"],
+    "craft-frozen": ["--belief", "craft", "--belief-mode", "frozen"],
+    "craft-finetune": ["--belief", "craft", "--belief-mode", "finetune"],
+    "gru-frozen": ["--belief", "gru", "--belief-mode", "frozen"],
+}
+# evaluate's figures (report["test"]) in the table's order
+FIGURES = ("success", "return", "final_success", "final_return", "final_minus_mean_success",
+           "final_minus_mean_return")
+HEADS = ("success", "return", "S_f", "R_f", "S_f - mean S", "R_f - mean R")
 
 
-def craft(*args: str, log: Path | None = None) -> subprocess.Popen:
+def craft(*args, log: Path) -> subprocess.Popen:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    out = open(log, "a") if log else subprocess.DEVNULL  # noqa: SIM115 - closed with the run
+    out = open(log, "a")  # noqa: SIM115 - the child keeps it; closed when the script ends
     return subprocess.Popen([sys.executable, "-m", "cli.main", *map(str, args)], cwd=REPO,
                             env=env, stdout=out, stderr=subprocess.STDOUT)
 
 
-def wait(*procs: subprocess.Popen) -> None:
-    for proc in procs:
-        if proc.wait() != 0:
-            raise SystemExit(f"{' '.join(map(str, proc.args[2:]))} failed ({proc.returncode})")
+def run_all(commands: list[list], jobs: int, log: Path) -> None:
+    """``craft`` commands, ``jobs`` at a time; stop at the first that fails."""
+    pending, running = list(commands), []
+    while pending or running:
+        while pending and len(running) < jobs:
+            running.append(craft(*pending.pop(0), log=log))
+        time.sleep(1.0)
+        for proc in [p for p in running if p.poll() is not None]:
+            running.remove(proc)
+            if proc.returncode != 0:
+                for other in running:
+                    other.terminate()
+                raise SystemExit(f"craft {shlex.join(map(str, proc.args[3:]))} failed "
+                                 f"({proc.returncode}); see {log}")
+
+
+def records(run: Path) -> list[dict]:
+    path = run / "metrics.jsonl"
+    return [json.loads(x) for x in path.read_text().splitlines()] if path.exists() else []
+
+
+def finished(run: Path, frames: int) -> bool:
+    rows = records(run)
+    return bool(rows) and rows[-1]["frames"] >= frames
 
 
 def end_points(run: Path, tail: int) -> dict:
-    records = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
-    last = records[-tail:]
+    """The training curve's last ``tail`` updates (the agent's own sampled rollouts)."""
+    last = records(run)[-tail:]
     mean = {k: float(np.mean([r[k] for r in last]))
-            for k in ("return", "success", "final_return", "final_success")}
+            for k in ("success", "return", "final_success", "final_return")}
+    mean["final_minus_mean_success"] = mean["final_success"] - mean["success"]
     mean["final_minus_mean_return"] = mean["final_return"] - mean["return"]
-    mean["frames"] = records[-1]["frames"]
-    # a run's compute and writes (checkpoint_s: runs from before it was recorded lack it)
-    mean["wall_s"] = sum(r["rollout_s"] + r["elbo_s"] + r["ppo_s"] + r["io_s"]
-                         + r.get("checkpoint_s", 0.0) for r in records)
     return mean
 
 
-def curve(run: Path, points: int) -> list[tuple[int, float, float]]:
-    records = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
-    edges = np.linspace(0, len(records), points + 1).astype(int)
-    return [(records[b - 1]["frames"],
-             float(np.mean([r["return"] for r in records[a:b]])),
-             float(np.mean([r["success"] for r in records[a:b]])))
-            for a, b in zip(edges[:-1], edges[1:], strict=True) if b > a]
+def mean_std(values: list[float]) -> tuple[float, float]:
+    return float(np.mean(values)), float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+
+
+def table(rows: dict[str, list[dict]], systems: list[str]) -> list[str]:
+    """Markdown: per system mean ± std over seeds of each figure, and the gap closed."""
+    lines = ["| system | seeds | " + " | ".join(HEADS) + " | gap closed (S_f) |",
+             "|---|---|" + "---|" * (len(HEADS) + 1)]
+    means = {s: {f: mean_std([r[f] for r in rows[s]]) for f in FIGURES}
+             for s in systems if rows.get(s)}
+    for system in systems:
+        if system not in means:
+            continue
+        cells = []
+        for figure in FIGURES:
+            m, sd = means[system][figure]
+            digits = 1 if "return" in figure else 3
+            sign = "+" if figure.startswith("final_minus") else ""
+            cells.append(f"{m:{sign}.{digits}f} ± {sd:.{digits}f}")
+        label = "oracle (goal given)" if system == "oracle" else system
+        lines.append(f"| {label} | {len(rows[system])} | " + " | ".join(cells)
+                     + f" | {gap_closed(means, system)} |")
+    return lines
+
+
+def gap_closed(means: dict, system: str) -> str:
+    if "none" not in means or "oracle" not in means:
+        return "–"
+    none, oracle = means["none"]["final_success"][0], means["oracle"]["final_success"][0]
+    if abs(oracle - none) < 1e-9:
+        return "– (no oracle gap)"
+    return f"{(means[system]['final_success'][0] - none) / (oracle - none):+.2f}"
+
+
+def bars(task: str, rows: dict[str, list[dict]]) -> list[str]:
+    """The issue's bars on the held-out test variations, where the systems ran."""
+    if not rows.get("none") or not rows.get("craft-frozen"):
+        return []
+    s_f = {s: np.mean([r["final_success"] for r in v]) for s, v in rows.items() if v}
+    lines = [f"- {task}: craft-frozen S_f - none S_f = {s_f['craft-frozen'] - s_f['none']:+.3f} "
+             "(bar >= +0.15 on reach-v3)"]
+    if rows.get("oracle"):
+        gap = s_f["oracle"] - s_f["none"]
+        closed = (s_f["craft-frozen"] - s_f["none"]) / gap if abs(gap) > 1e-9 else float("nan")
+        lines.append(f"- {task}: oracle S_f - none S_f = {gap:+.3f}; gap closed by craft-frozen "
+                     f"{closed:+.2f} (bar >= 0.5 on reach-v3)")
+    craft_gain = [r["final_minus_mean_return"] for r in rows["craft-frozen"]]
+    none_gain = [r["final_minus_mean_return"] for r in rows["none"]]
+    above = all(c > n for c, n in zip(craft_gain, none_gain, strict=True))
+    lines.append(f"- {task}: craft-frozen R_f - mean R per seed "
+                 f"{', '.join(f'{g:+.1f}' for g in craft_gain)} (none: "
+                 f"{', '.join(f'{g:+.1f}' for g in none_gain)}); > 0 on every seed: "
+                 f"{all(g > 0 for g in craft_gain)}, above none's on every seed: {above}")
+    if rows.get("gru-frozen"):
+        lines.append(f"- {task}: craft-frozen S_f {s_f['craft-frozen']:.3f} against gru-frozen "
+                     f"{s_f['gru-frozen']:.3f} (same recipe, same data)")
+    return lines
+
+
+def prepare(task: str, out: Path, args, log: Path) -> dict[str, Path]:
+    """The task's collections and pretrained beliefs (each skipped once it exists)."""
+    shape = ["--episodes-per-meta", args.episodes_per_meta, "--max-steps", args.max_steps]
+    scripted, random = out / "scripted", out / "random"
+    collect = []
+    if not (scripted / "meta" / "info.json").exists():
+        collect.append(["collect", scripted, "--benchmark", task, "--split", "train",
+                        "--variations", 50, "--meta-episodes", 4, *shape, "--noise",
+                        "0,0.5,1,2", "--workers", 1, "--seed", args.seed, "--quiet",
+                        *(["--resume"] if scripted.exists() else [])])
+    if not (random / "meta" / "info.json").exists():
+        collect.append(["collect", random, "--benchmark", task, "--split", "train",
+                        "--variations", 50, "--meta-episodes", 2, *shape, "--policy", "random",
+                        "--workers", 1, "--seed", args.seed, "--quiet",
+                        *(["--resume"] if random.exists() else [])])
+    run_all(collect, args.jobs, log)
+    beliefs = {"craft": out / "pretrain-craft", "gru": out / "pretrain-gru"}
+    wanted = {s.split("-")[0] for s in args.systems} & set(beliefs)
+    run_all([["pretrain", scripted, random, "--out", beliefs[b], "--belief", b, "--steps",
+              args.pretrain_steps, "--batch-size", 10, "--checkpoint-every", 100, "--seed",
+              args.seed, "--quiet", *(["--resume"] if beliefs[b].exists() else [])]
+             for b in sorted(wanted) if not (beliefs[b] / "eval.json").exists()], args.jobs, log)
+    return beliefs
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("runs/learning-check"))
+    parser.add_argument("--tasks", nargs="+", default=["reach-v3", "push-v3"])
+    parser.add_argument("--systems", nargs="+", default=list(SYSTEMS), choices=list(SYSTEMS))
+    parser.add_argument("--ppo-seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--frames", type=int, default=500_000)
     parser.add_argument("--num-envs", type=int, default=4)
     parser.add_argument("--episodes-per-meta", type=int, default=3)
     parser.add_argument("--max-steps", type=int, default=200)
     parser.add_argument("--pretrain-steps", type=int, default=800)
+    parser.add_argument("--ppo-preset", default="craft", help="craft finetune --ppo preset=")
     parser.add_argument("--seed", type=int, default=0, help="of the data and the pretraining")
-    parser.add_argument("--ppo-seeds", type=int, nargs="+", default=[0],
-                        help="seeds of the PPO runs, two at a time (none and craft)")
+    parser.add_argument("--eval-variations", type=int, default=50,
+                        help="ML1 test variations each run is scored on")
+    parser.add_argument("--jobs", type=int, default=2, help="craft commands at a time")
     parser.add_argument("--tail", type=int, default=10, help="updates averaged at the end")
+    parser.add_argument("--doc", type=Path, help="also write the result here")
     args = parser.parse_args()
+    if args.episodes_per_meta < 3:
+        parser.error("--episodes-per-meta must be at least 3: adaptation needs episodes after "
+                     "the first")
     out = args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
     log = out / "log.txt"
-    shape = ["--episodes-per-meta", args.episodes_per_meta, "--max-steps", args.max_steps]
     start = time.perf_counter()
-
-    scripted, random = out / "reach-scripted", out / "reach-random"
-    if not scripted.exists():
-        wait(craft("collect", scripted, "--benchmark", "reach-v3", "--split", "train",
-                   "--variations", 50, "--meta-episodes", 4, *shape, "--noise", "0,0.5,1,2",
-                   "--workers", 2, "--seed", args.seed, "--quiet", log=log))
-    if not random.exists():
-        wait(craft("collect", random, "--benchmark", "reach-v3", "--split", "train",
-                   "--variations", 50, "--meta-episodes", 2, *shape, "--policy", "random",
-                   "--workers", 2, "--seed", args.seed, "--quiet", log=log))
-    pretrained = out / "pretrain-craft"
-    if not (pretrained / "eval.json").exists():
-        resume = ["--resume"] if pretrained.exists() else []
-        wait(craft("pretrain", scripted, random, "--out", pretrained, "--belief", "craft",
-                   "--steps", args.pretrain_steps, "--batch-size", 10, "--checkpoint-every",
-                   100, "--seed", args.seed, "--quiet", *resume, log=log))
-    prepared = time.perf_counter() - start
-
     frames_per_update = args.num_envs * args.episodes_per_meta * args.max_steps
-    flags = {"none": ["--belief", "none"],
-             "craft": ["--belief", "craft", "--belief-init", pretrained,
-                       "--belief-mode", "frozen"]}
-    runs = {(name, seed): out / f"ppo-{name}-seed{seed}"
-            for seed in args.ppo_seeds for name in flags}
-    for seed in args.ppo_seeds:  # both systems of a seed at once, one core each
-        procs = []
-        for name in flags:
-            run = runs[name, seed]
-            done = (run / "metrics.jsonl").exists() and end_points(run, 1)["frames"] >= (
-                args.frames // frames_per_update * frames_per_update)
-            if not done:
-                resume = ["--resume"] if (run / "checkpoints" / "last").exists() else []
-                procs.append(craft(
-                    "finetune", "--out", run, *flags[name], "--benchmark", "reach-v3",
-                    "--frames", args.frames, "--num-envs", args.num_envs, *shape,
-                    "--workers", 1, "--seed", seed, "--checkpoint-every", 10,
-                    "--no-experience", "--quiet", *resume, log=log))
-        wait(*procs)
-    print(f"reach-v3 (goal hidden), {args.num_envs} envs x {args.episodes_per_meta} episodes x "
-          f"{args.max_steps} steps per meta-episode; data and pretraining seed {args.seed}, "
-          f"PPO seeds {' '.join(map(str, args.ppo_seeds))}; data and pretraining "
-          f"{prepared:.0f} s, whole script {time.perf_counter() - start:.0f} s")
-    print("\nlearning curves (frames: mean return / success over each stretch, mean over seeds)")
-    curves = {name: np.mean([curve(runs[name, s], 10) for s in args.ppo_seeds], axis=0)
-              for name in flags}
-    for (f, r0, s0), (_, r1, s1) in zip(curves["none"], curves["craft"], strict=True):
-        print(f"  {f:>9,.0f}  none {r0:8.1f} / {s0:.3f}   craft {r1:8.1f} / {s1:.3f}")
-    print(f"\nend points (mean of the last {args.tail} updates)")
-    results = {f"{name}-seed{seed}": end_points(run, args.tail)
-               for (name, seed), run in runs.items()}
-    for name in flags:
-        seeds = [results[f"{name}-seed{s}"] for s in args.ppo_seeds]
-        results[name] = {k: float(np.mean([e[k] for e in seeds])) for k in seeds[0]}
-    for name, e in results.items():
-        print(f"  {name:<12} frames {e['frames']:,.0f}  return {e['return']:.1f}  success "
-              f"{e['success']:.3f}  final return {e['final_return']:.1f}  R_f - mean R "
-              f"{e['final_minus_mean_return']:+.1f}  final success {e['final_success']:.3f}  "
-              f"({e['wall_s']:.0f} s of updates)")
-    c, n = results["craft"], results["none"]
-    print(f"\nmeans over seeds: craft return > none: {c['return'] > n['return']}; success > "
-          f"none: {c['success'] > n['success']}; craft R_f > mean R: "
-          f"{c['final_return'] > c['return']}")
-    (out / "result.json").write_text(json.dumps(results, indent=2) + "\n")
+    frames = args.frames // frames_per_update * frames_per_update
+    shape = ["--episodes-per-meta", args.episodes_per_meta, "--max-steps", args.max_steps]
+
+    runs: dict[tuple[str, str, int], Path] = {}
+    for task in args.tasks:
+        beliefs = prepare(task, out / task, args, log)
+        commands = []
+        for seed in args.ppo_seeds:
+            for system in args.systems:
+                run = out / task / f"{system}-{args.ppo_preset}-s{seed}"
+                runs[task, system, seed] = run
+                if finished(run, frames):
+                    continue
+                init = beliefs.get(system.split("-")[0])
+                commands.append([
+                    "finetune", "--out", run, *SYSTEMS[system],
+                    *(["--belief-init", init] if init and "--belief-mode" in SYSTEMS[system]
+                      else []),
+                    "--benchmark", task, "--frames", args.frames, "--num-envs", args.num_envs,
+                    *shape, "--workers", 1, "--seed", seed, "--checkpoint-every", 10,
+                    "--ppo", f"preset={args.ppo_preset}", "--quiet",
+                    *(["--no-experience"] if system != "craft-finetune" else []),
+                    *(["--resume"] if (run / "checkpoints" / "last").exists() else [])])
+        run_all(commands, args.jobs, log)
+        run_all([["evaluate", run, "--out", run / "eval-test", "--split", "test",
+                  "--variations", args.eval_variations, "--workers", 1, "--num-envs", 10,
+                  "--quiet"]
+                 for (t, _, _), run in runs.items()
+                 if t == task and not (run / "eval-test" / "report.json").exists()],
+                args.jobs, log)
+        plots = out / task / "plots"
+        if not plots.exists():
+            run_all([["plot", *[r for (t, _, _), r in runs.items() if t == task], "--out",
+                      plots, "--variations", 2, "--workers", 1]], 1, log)
+
+    command = "python bench/learning_check.py " + shlex.join(sys.argv[1:])
+    lines = ["# Learning check: does the belief help the agent adapt?", "",
+             f"`{command}`", "",
+             f"ML1, the goal hidden; {args.num_envs} envs x {args.episodes_per_meta} episodes x "
+             f"{args.max_steps} steps per meta-episode, {frames:,} frames per run, PPO preset "
+             f"`{args.ppo_preset}`, PPO seeds {' '.join(map(str, args.ppo_seeds))} (data and "
+             f"pretraining seed {args.seed}); beliefs pretrained with `craft pretrain`'s "
+             f"default recipe for {args.pretrain_steps} updates on the ML1 training variations. "
+             f"Whole script: {time.perf_counter() - start:,.0f} s on this machine.", ""]
+    summary: dict = {}
+    for task in args.tasks:
+        tested = {s: [json.loads((runs[task, s, seed] / "eval-test" / "report.json"
+                                  ).read_text())["test"] for seed in args.ppo_seeds]
+                  for s in args.systems}
+        trained = {s: [end_points(runs[task, s, seed], args.tail) for seed in args.ppo_seeds]
+                   for s in args.systems}
+        summary[task] = {"test": tested, "training": trained}
+        lines += [f"## {task}", "",
+                  f"Held-out ML1 test variations ({args.eval_variations}, goals never trained "
+                  "on), `craft evaluate --split test`: mean ± std over seeds.", "",
+                  *table(tested, args.systems), "",
+                  f"Training rollouts (sampled actions), the last {args.tail} updates:", "",
+                  *table(trained, args.systems), "",
+                  f"Curves: `{(out / task / 'plots').relative_to(out)}/` (`craft plot`).", ""]
+    lines += ["## Bars", "", *[b for task in args.tasks
+                               for b in bars(task, summary[task]["test"])], ""]
+    text = "\n".join(lines)
+    print(text)
+    (out / "learning_check.md").write_text(text)
+    (out / "result.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if args.doc:
+        args.doc.write_text(text)
 
 
 if __name__ == "__main__":

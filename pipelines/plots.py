@@ -43,6 +43,7 @@ import torch
 
 from craft_data.features import OBS_STATE, REWARD
 from pipelines.config_file import check_at_least
+from pipelines.rl.checkpoints import ORACLE
 from pipelines.run_groups import RunGroup, RunRecord, group_runs, load_runs
 from pipelines.seen_tasks import collection_settings
 
@@ -235,7 +236,8 @@ class Latents:
 def _has_belief(record: RunRecord) -> bool:
     from pipelines.run_dir import last_checkpoint
 
-    return record.config.get("belief", "none") != "none" and \
+    # an oracle's policy reads the goal: it has no belief to draw
+    return record.config.get("belief", "none") not in ("none", ORACLE) and \
         last_checkpoint(record.path) is not None
 
 
