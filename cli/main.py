@@ -525,8 +525,8 @@ def import_mcap(
     )] = 80,
 ) -> None:
     """Import MCAP recordings (JSON messages) as an action-free LeRobot dataset for pretrain."""
-    from pipelines.mcap import ImportConfig
-    from pipelines.mcap import import_mcap as run_import
+    from pipelines.mcap_import import ImportConfig
+    from pipelines.mcap_import import import_mcap as run_import
 
     if len(paths) < 2:
         fail("import-mcap needs at least one FILE and then OUT")
@@ -567,8 +567,8 @@ def export_mcap(
     device: Annotated[str, typer.Option(help="Where the belief runs: cpu or cuda[:N].")] = "cpu",
 ) -> None:
     """Export a dataset's episodes (and a belief along them) as MCAP, to scrub in Foxglove."""
-    from pipelines.mcap import ExportConfig, parse_episodes
-    from pipelines.mcap import export_mcap as run_export
+    from pipelines.mcap_export import ExportConfig, parse_episodes
+    from pipelines.mcap_export import export_mcap as run_export
 
     config = run_or_fail(lambda: ExportConfig(
         dataset=dataset, out=out,

@@ -21,7 +21,8 @@ from cli.main import app, parse_floats
 from pipelines.collect import CollectConfig
 from pipelines.compare import compare_runs
 from pipelines.info import dataset_info
-from pipelines.mcap import ExportConfig, ImportConfig
+from pipelines.mcap_export import ExportConfig
+from pipelines.mcap_import import ImportConfig
 from pipelines.plots import PlotConfig
 from pipelines.pretrain import PretrainConfig
 from pipelines.probe import probe_run

@@ -15,7 +15,7 @@ from test_pretrain import tiny
 
 from craft_data.frames import read_columns, read_info, read_tasks
 from craft_model import arrival_rewards, load_belief
-from pipelines.mcap import ImportConfig, import_mcap
+from pipelines.mcap_import import ImportConfig, import_mcap
 from pipelines.pretrain import pretrain
 
 FPS = 80
