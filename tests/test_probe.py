@@ -11,16 +11,8 @@ import torch
 from craft_data.contexts import ContextData
 from craft_model import BeliefModel, arrival_rewards, build_belief, save_belief
 from craft_model.configuration_belief import BeliefConfig
-from pipelines.probe import (
-    cross_val_accuracy,
-    cross_val_r2,
-    format_probe,
-    grouped_folds,
-    probe_beliefs,
-    probe_run,
-    r2_score,
-    read_beliefs,
-)
+from pipelines.probe import format_probe, probe_beliefs, probe_run, read_beliefs
+from pipelines.probe_fit import cross_val_accuracy, cross_val_r2, grouped_folds, r2_score
 
 S, A = 6, 2
 SMALL_MODELS = {
