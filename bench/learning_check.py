@@ -194,7 +194,7 @@ def main() -> None:
     parser.add_argument("--episodes-per-meta", type=int, default=3)
     parser.add_argument("--max-steps", type=int, default=200)
     parser.add_argument("--pretrain-steps", type=int, default=800)
-    parser.add_argument("--ppo-preset", default="craft", help="craft finetune --ppo preset=")
+    parser.add_argument("--ppo-preset", default="sdvt", help="craft finetune --ppo preset=")
     parser.add_argument("--seed", type=int, default=0, help="of the data and the pretraining")
     parser.add_argument("--eval-variations", type=int, default=50,
                         help="ML1 test variations each run is scored on")

@@ -97,7 +97,7 @@ def test_no_ppo_gradient_reaches_the_belief(reach_tasks):
                         torch.from_numpy(rollout.states).reshape(24, -1), beliefs,
                         torch.from_numpy(rollout.actions).reshape(24, -1),
                         torch.from_numpy(rollout.logprobs).reshape(-1), torch.randn(24),
-                        torch.randn(24))
+                        torch.randn(24), old_values=torch.from_numpy(rollout.values).reshape(-1))
     assert np.isfinite(losses["loss"])
     for name, p in belief.named_parameters():
         assert p.grad is None or torch.all(p.grad == 0), name

@@ -51,8 +51,8 @@ def test_episode_end_inside_a_meta_episode_is_not_terminal():
 
 
 def test_clipped_surrogate_by_hand():
-    config = PPOConfig(clip=0.1, entropy_coef=0.01, value_coef=0.5,
-                       normalize_advantages=False)
+    config = PPOConfig(preset="craft", clip=0.1, entropy_coef=0.01, value_coef=0.5,
+                       normalize_advantages=False)  # the squared-error value loss
     old = torch.zeros(3)
     new = torch.log(torch.tensor([1.5, 0.5, 1.05]))  # ratios 1.5, 0.5, 1.05
     adv = torch.tensor([1.0, -2.0, 3.0])
@@ -85,7 +85,7 @@ def test_config_rejects_nonsense():
 
 
 def test_presets_fill_what_is_not_given():
-    craft, sdvt = PPOConfig(), PPOConfig(preset="sdvt")
+    craft, sdvt = PPOConfig(preset="craft"), PPOConfig()
     assert (craft.update_epochs, craft.value_loss, craft.adam_eps, craft.std_range,
             craft.normalize_belief) == (2, "mse", 1e-5, (), False)
     assert (sdvt.update_epochs, sdvt.value_loss, sdvt.adam_eps, sdvt.std_range,
@@ -121,7 +121,7 @@ def test_a_run_from_before_the_presets_resumes_as_the_craft_preset(tmp_path):
     from pipelines.run_dir import check_same_settings
 
     config = FinetuneConfig(out=tmp_path, belief="none", frames=48, num_envs=2,
-                            episodes_per_meta=2, max_steps=12)
+                            episodes_per_meta=2, max_steps=12, ppo={"preset": "craft"})
     old = config.to_json()
     old["ppo"] = {k: v for k, v in old["ppo"].items()
                   if k not in ("preset", "value_loss", "adam_eps", "std_range",

@@ -19,7 +19,8 @@ from craft_model.modeling_policy import ActorCritic, RunningNorm
 from pipelines.rl.rollout import Rollout
 
 VALUE_LOSSES = ("mse", "clipped_huber")
-# What the paper's table leaves open, as two named presets (``--ppo preset=NAME``):
+# What the paper's table leaves open, as two named presets (``--ppo preset=NAME``). The default
+# is "sdvt", the better of the two in the learning check (docs/learning_check.md).
 PPO_PRESETS: dict[str, dict] = {
     # this project's first settings: 2 epochs as VariBAD's MuJoCo configs
     # (lmzintgraf/varibad, config/mujoco), an unclipped squared-error value loss and Adam eps
@@ -39,7 +40,7 @@ class PPOConfig:
     """The paper's PPO settings (Table "... RL Hyperparameters"), plus what it leaves open:
     the fields after ``num_minibatches`` left None take ``preset``'s values."""
 
-    preset: str = "craft"
+    preset: str = "sdvt"
     lr: float = 7e-4
     gamma: float = 0.99
     gae_lambda: float = 0.9  # the table's tau
