@@ -253,7 +253,8 @@ def main() -> None:
              f"`{args.ppo_preset}`, PPO seeds {' '.join(map(str, args.ppo_seeds))} (data and "
              f"pretraining seed {args.seed}); beliefs pretrained with `craft pretrain`'s "
              f"default recipe for {args.pretrain_steps} updates on the ML1 training variations. "
-             f"Whole script: {time.perf_counter() - start:,.0f} s on this machine.", ""]
+             f"This invocation: {time.perf_counter() - start:,.0f} s (it skips what an earlier "
+             "one finished).", ""]
     summary: dict = {}
     for task in args.tasks:
         tested = {s: [json.loads((runs[task, s, seed] / "eval-test" / "report.json"

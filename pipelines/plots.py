@@ -203,13 +203,17 @@ def plot_curve(groups: Sequence[RunGroup], out: Path, stem: str, title: str, yla
         if "success" in key and minus is None:
             ax.set_ylim(-0.02, 1.02)
     axes[0][0].set_ylabel(ylabel)
-    rows = -(-len(legend) // 3)
+    # as many legend columns as the longest label leaves room for (about 15 characters of
+    # 8-point text per inch), at most 3
+    longest = max(len(label) for label in legend)
+    ncol = max(1, min(3, len(legend), int(5.5 * len(panels) * 15 // (longest + 4))))
+    rows = -(-len(legend) // ncol)
     fig.legend(list(legend.values()), list(legend), loc="lower center", fontsize=8,
-               ncol=min(3, len(legend)), frameon=False)
+               ncol=ncol, frameon=False)
     fig.suptitle(title + (f" (trailing mean of {smooth} logged points)" if smooth > 1 else ""))
     fig.tight_layout(rect=(0, 0.05 + 0.045 * rows, 1, 1))
     path = out / f"{stem}.png"
-    fig.savefig(path, dpi=DPI)
+    fig.savefig(path, dpi=DPI, bbox_inches="tight")  # a legend wider than the axes stays in
     plt.close(fig)
     return path
 
