@@ -40,7 +40,7 @@ import torch
 from craft_data.features import OBS_STATE, REWARD
 from pipelines.config_file import check_at_least
 from pipelines.latent_plots import DPI, Latents, plot_latents
-from pipelines.rl.checkpoints import ORACLE
+from pipelines.rl import ORACLE
 from pipelines.run_groups import RunGroup, RunRecord, group_runs, load_runs
 from pipelines.seen_tasks import collection_settings
 

@@ -30,7 +30,7 @@ from craft_data.hub import REPO_ID, is_dataset_root, resolve_dataset
 from craft_data.lerobot_io import open_dataset, silence_lerobot_logging
 from craft_model.checkpoint import CONFIG_NAME, WEIGHTS_NAME, checkpoint_dir, load_belief
 from pipelines.probe import METRICS, format_probe
-from pipelines.rl.checkpoints import ORACLE, ORACLE_LABEL
+from pipelines.rl import ORACLE, ORACLE_LABEL
 from pipelines.run_dir import CHECKPOINTS
 
 EVAL_NAME = "eval.json"

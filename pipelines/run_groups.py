@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipelines.rl.checkpoints import ORACLE, ORACLE_LABEL
+from pipelines.rl import ORACLE, ORACLE_LABEL
 
 METRICS_FILE = "metrics.jsonl"
 CONFIG_FILE = "config.json"

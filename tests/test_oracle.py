@@ -12,7 +12,8 @@ from conftest import invoke_craft
 
 from craft_data.benchmarks import load_benchmark
 from craft_data.vector_env import MetaVectorEnv
-from pipelines.rl.checkpoints import ORACLE_LABEL, load_policy
+from pipelines.rl import ORACLE_LABEL
+from pipelines.rl.checkpoints import load_policy
 from pipelines.rl.evaluate import EvaluateConfig, evaluate
 from pipelines.rl.finetune import FinetuneConfig, finetune
 from pipelines.rl.rollout import PolicyActor, play

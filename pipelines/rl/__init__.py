@@ -7,3 +7,9 @@
     scoring      the paper's per-task figures of played meta-episodes
     evaluate     the evaluation command; official (metaworld's own) and report (report.md)
 """
+
+# ``--belief oracle``: the hidden goal in place of a belief, an upper bound for research, never
+# a result; what every report, plot and table calls it (here, so that reading a run's label
+# imports nothing)
+ORACLE = "oracle"
+ORACLE_LABEL = "oracle (goal given)"

@@ -23,10 +23,6 @@ from pipelines.training import TRAINER_STATE
 
 POLICY_WEIGHTS = "policy.safetensors"
 POLICY_CONFIG = "policy_config.json"
-# ``--belief oracle``: the hidden goal in place of a belief, an upper bound for research, never
-# a result; what every report, plot and table calls it
-ORACLE = "oracle"
-ORACLE_LABEL = "oracle (goal given)"
 
 
 def reads_belief(policy_config: dict) -> bool:

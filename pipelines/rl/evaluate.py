@@ -44,8 +44,8 @@ from pipelines.cluster import check_backend, env_workers, make_vector_env
 from pipelines.config_file import check_at_least
 from pipelines.output_lock import locks_output
 from pipelines.progress import FrameProgress
+from pipelines.rl import ORACLE_LABEL
 from pipelines.rl.checkpoints import (
-    ORACLE_LABEL,
     POLICY_CONFIG,
     POLICY_WEIGHTS,
     is_oracle,

@@ -46,13 +46,14 @@ from pipelines.cluster import check_backend, env_workers, make_vector_env
 from pipelines.config_file import check_at_least, merge_options
 from pipelines.output_lock import locks_output
 from pipelines.progress import FrameProgress
+from pipelines.rl import ORACLE
 from pipelines.rl.belief_updates import (
     ELBOConfig,
     MetaEpisodeBuffer,
     elbo_updates,
     set_normalization_from,
 )
-from pipelines.rl.checkpoints import ORACLE, Learner, restore_checkpoint, save_checkpoint
+from pipelines.rl.checkpoints import Learner, restore_checkpoint, save_checkpoint
 from pipelines.rl.experience import Experience, rebuild_buffer
 from pipelines.rl.ppo import PPO_PRESETS, PPOConfig, ReturnScaler, ppo_step
 from pipelines.rl.rollout import PolicyActor, Rollout, kv_dtype, play, torch_threads

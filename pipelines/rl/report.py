@@ -3,7 +3,7 @@ beside this evaluation's, the final-episode gains, and metaworld's own figures w
 
 from __future__ import annotations
 
-from pipelines.rl.checkpoints import ORACLE_LABEL
+from pipelines.rl import ORACLE_LABEL
 from pipelines.rl.official import OfficialScale
 from pipelines.seen_tasks import UNKNOWN
 
