@@ -50,6 +50,7 @@ SETTINGS: dict[str, tuple[str, list[str]]] = {
                                "reward_targets=raw"]),
     "recipe": ("craft", []),
     "recipe-relabel": ("craft", ["--relabel"]),
+    "recipe-joint": ("craft", ["--model", "cross_kv=joint"]),
     "gru-paper": ("gru", ["--recipe", "paper"]),
     "gru-recipe": ("gru", []),
     "gru-recipe-relabel": ("gru", ["--relabel"]),

@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 from craft_model.configuration_belief import BeliefConfig, require_positive
 
+CROSS_KV = ("split", "joint")
+
 
 @dataclass
 class CraftConfig(BeliefConfig):
@@ -13,6 +15,13 @@ class CraftConfig(BeliefConfig):
 
     `n_blocks` is the depth of each of the three stacks: state encoder, reward self-attention
     and the shifted state-reward cross-attention.
+
+    `cross_kv` is what the cross-attention reads at each past position j: "split" (the
+    paper's) takes keys from the state stream u^s_j and values from the reward stream u^r_j,
+    so its output is a state-weighted average of reward features; "joint" takes both keys and
+    values from [u^s_j ; u^r_j], so that the weights can depend on the rewards and the values
+    carry the states: a reward-weighted average of where rewards were earned, which is what
+    locating a hidden goal takes.
     """
 
     d_model: int = 256
@@ -22,12 +31,17 @@ class CraftConfig(BeliefConfig):
     state_embed_dim: int = 32
     reward_embed_dim: int = 16
     rope_base: float = 10_000.0
+    cross_kv: str = "split"  # "split" (paper: keys u^s, values u^r) or "joint" ([u^s ; u^r])
 
     def __post_init__(self) -> None:
         super().__post_init__()
         for name in ("d_model", "n_blocks", "n_heads", "ffn_dim", "state_embed_dim",
                      "reward_embed_dim", "rope_base"):
             require_positive(name, getattr(self, name))
+        if self.cross_kv not in CROSS_KV:
+            raise ValueError(
+                f"cross_kv must be one of {', '.join(CROSS_KV)}, got {self.cross_kv!r}"
+            )
         if self.d_model % self.n_heads:
             raise ValueError(
                 f"d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})"

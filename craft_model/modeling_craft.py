@@ -4,6 +4,7 @@ state tokens  s_0 .. s_T   -> embed -> causal self-attention (RoPE) -> u^s_0 .. 
 reward tokens (rho_t, reset_t) -> embed -> causal self-attention (RoPE) -> u^r_0 .. u^r_T
 h_i = cross-attention(query u^s_{i+1}; keys u^s_0..u^s_i; values u^r_0..u^r_i)  (RoPE: query
       position i+1, key positions j), then psi(h_i) -> mu, log-variance.
+      (`cross_kv = "joint"`: keys and values both from [u^s_j ; u^r_j].)
 
 Output t (the belief for acting at s_t) is h_{t-1}; output 0 is the prior. Incremental
 inference keeps keys and values of the three attentions in a per-row cache, see `CraftCache`.
@@ -61,13 +62,14 @@ class RotaryEmbedding(nn.Module):
 class RotaryAttention(nn.Module):
     """Multi-head attention whose queries, keys and values may come from different streams."""
 
-    def __init__(self, config: CraftConfig):
+    def __init__(self, config: CraftConfig, kv_dim: int | None = None):
         super().__init__()
         d = config.d_model
+        kv_dim = kv_dim or d  # the width of what keys and values are projected from
         self.n_heads = config.n_heads
         self.query = nn.Linear(d, d, bias=False)
-        self.key = nn.Linear(d, d, bias=False)
-        self.value = nn.Linear(d, d, bias=False)
+        self.key = nn.Linear(kv_dim, d, bias=False)
+        self.value = nn.Linear(kv_dim, d, bias=False)
         self.proj = nn.Linear(d, d)
         self.dropout = config.dropout
         self.resid_dropout = nn.Dropout(config.dropout)
@@ -108,10 +110,10 @@ class FeedForward(nn.Module):
 class AttentionBlock(nn.Module):
     """Pre-norm attention and feed-forward, the layers both block kinds share."""
 
-    def __init__(self, config: CraftConfig):
+    def __init__(self, config: CraftConfig, kv_dim: int | None = None):
         super().__init__()
         self.ln_1 = nn.LayerNorm(config.d_model)
-        self.attn = RotaryAttention(config)
+        self.attn = RotaryAttention(config, kv_dim)
         self.ln_2 = nn.LayerNorm(config.d_model)
         self.ffn = FeedForward(config)
 
@@ -130,11 +132,17 @@ class SelfAttentionBlock(AttentionBlock):
 
 class CrossAttentionBlock(AttentionBlock):
     """The one-step-shifted cross-attention: query at position i+1 (the state stream), keys
-    u^s_j and values u^r_j at positions j <= i. Pre-norm on the query stream; keys and values
-    come already normalised from their stacks."""
+    u^s_j and values u^r_j at positions j <= i (both [u^s_j ; u^r_j] with `cross_kv =
+    "joint"`). Pre-norm on the query stream; keys and values come already normalised from
+    their stacks."""
+
+    def __init__(self, config: CraftConfig):
+        joint = config.cross_kv == "joint"
+        super().__init__(config, kv_dim=2 * config.d_model if joint else None)
 
     def forward(self, x: Tensor, keys: Tensor, values: Tensor, rope: RotaryEmbedding) -> Tensor:
-        """x (B, T-1, d): queries at positions 1..T-1; keys, values (B, T-1, d) at 0..T-2."""
+        """x (B, T-1, d): queries at positions 1..T-1; keys, values (B, T-1, d | 2d) at
+        0..T-2."""
         pos = torch.arange(x.shape[1], device=x.device)[None]  # (1, T-1)
         a = self.attn
         q = a.q(self.ln_1(x), rope, pos + 1)
@@ -228,9 +236,11 @@ class _StepWeights:
     proj: list[tuple[Tensor, Tensor]]  # (2, d, d), (2, 1, d)
     ffn: list[tuple[Tensor, Tensor, Tensor, Tensor]]  # (2, d, F), (2, 1, F), (2, F, d), (2, 1, d)
     final: tuple[Tensor, Tensor]  # ln_state and ln_reward: scales, shifts (2, 1, d)
-    # cross block 0: (3, d, d), (3, 1, d): its query from norm(u^s), keys from u^s, values
-    # from u^r; blocks 1..: keys and values (2, d, d), queries (d, d), (d,) from their input
-    cross_qkv: tuple[Tensor, Tensor]
+    # cross_kv "split": block 0's (3, d, d), (3, 1, d): its query from norm(u^s), keys from
+    # u^s, values from u^r; blocks 1..: keys and values (2, d, d), queries (d, d), (d,) from
+    # their input. "joint": no cross_qkv; every block's keys and values (2d, 2d) [k v] from
+    # [u^s ; u^r], its query from cross_q
+    cross_qkv: tuple[Tensor, Tensor] | None
     cross_kv: list[Tensor]
     cross_q: list[tuple[Tensor, Tensor]]
     cross_proj: list[tuple[Tensor, Tensor]]
@@ -332,8 +342,12 @@ class CraftBelief(BeliefModel):
             r = block(r, self.rope)
         u_r = self.ln_reward(r)
         h = u_s[:, 1:]  # (B, T-1, d): h_i starts from its query u^s_{i+1}
+        if self.config.cross_kv == "joint":
+            keys = values = torch.cat([u_s, u_r], -1)[:, :-1]  # (B, T-1, 2d)
+        else:
+            keys, values = u_s[:, :-1], u_r[:, :-1]
         for block in self.cross_blocks:
-            h = block(h, u_s[:, :-1], u_r[:, :-1], self.rope)
+            h = block(h, keys, values, self.rope)
         return self.head(self.ln_belief(h))  # (B, T-1, 2L)
 
     def _new_cache(self, batch_size: int, kv_dtype: torch.dtype | None) -> CraftCache:
@@ -419,14 +433,20 @@ class CraftBelief(BeliefModel):
         cross_q = [_folded(blk.attn.query, blk.ln_1) for blk in self.cross_blocks]
         cross_q = [(w[:, pairs], b[pairs]) for w, b in cross_q]
         cross_k = [blk.attn.key.weight[pairs].t() for blk in self.cross_blocks]
-        c0 = self.cross_blocks[0]
-        zero = c0.attn.key.weight.new_zeros(cfg.d_model)
-        cross_qkv = _stack([cross_q[0], (cross_k[0], zero), (c0.attn.value.weight.t(), zero)])
+        if cfg.cross_kv == "joint":
+            cross_qkv = None
+            cross_kv = [torch.cat([k, blk.attn.value.weight.t()], 1).contiguous()
+                        for k, blk in zip(cross_k, self.cross_blocks, strict=True)]
+        else:
+            c0 = self.cross_blocks[0]
+            zero = c0.attn.key.weight.new_zeros(cfg.d_model)
+            cross_qkv = _stack([cross_q[0], (cross_k[0], zero), (c0.attn.value.weight.t(), zero)])
+            cross_kv = [torch.stack([k, blk.attn.value.weight.t()])
+                        for k, blk in zip(cross_k, self.cross_blocks, strict=True)]
         return _StepWeights(
             sources=sources, key=(sources[0].data_ptr(), sum(map(_VERSION, sources))),
             embed=embed, qkv=qkv, proj=proj, ffn=ffn, final=final, cross_qkv=cross_qkv,
-            cross_kv=[torch.stack([k, blk.attn.value.weight.t()])
-                      for k, blk in zip(cross_k, self.cross_blocks, strict=True)],
+            cross_kv=cross_kv,
             cross_q=[(w.contiguous(), b) for w, b in cross_q],
             cross_proj=[_folded(blk.attn.proj) for blk in self.cross_blocks],
             cross_ffn=[_folded(blk.ffn.net[0], blk.ln_2) + _folded(blk.ffn.net[2])
@@ -551,22 +571,31 @@ class CraftBelief(BeliefModel):
         u = torch.addcmul(P.final[1], F.layer_norm(x, (d,), eps=eps), P.final[0])  # u^s, u^r
         # s_t becomes a key and rho_t a value of every cross-attention at slot t; the query
         # at t reads slots < t only (h_{t-1}), so writing them first changes nothing
-        qkv = torch.baddbmm(P.cross_qkv[1], torch.cat([F.layer_norm(u[:1], (d,), eps=eps), u]),
-                            P.cross_qkv[0])  # (3, B, d): block 0's query, keys, values
-        _rotate_(qkv[:2].view(2, B, H, hd), at.rot)
-        for i in range(cfg.n_blocks):
-            kv = qkv[1:] if i == 0 else torch.bmm(u, P.cross_kv[i])
-            kv = kv.view(2, B, H, hd)
-            if i > 0:
+        if P.cross_qkv is None:  # joint: keys and values from [u^s_t ; u^r_t]
+            q0, memory = None, torch.cat([u[0], u[1]], -1)  # (B, 2d)
+            for i in range(cfg.n_blocks):
+                kv = torch.mm(memory, P.cross_kv[i]).view(B, 2, H, hd).transpose(0, 1)
                 _rotate_(kv[0], at.rot)
-            at.write(cache.cross_kv[i], kv)
+                at.write(cache.cross_kv[i], kv)
+        else:
+            qkv = torch.baddbmm(P.cross_qkv[1],
+                                torch.cat([F.layer_norm(u[:1], (d,), eps=eps), u]),
+                                P.cross_qkv[0])  # (3, B, d): block 0's query, keys, values
+            _rotate_(qkv[:2].view(2, B, H, hd), at.rot)
+            q0 = qkv[0]
+            for i in range(cfg.n_blocks):
+                kv = qkv[1:] if i == 0 else torch.bmm(u, P.cross_kv[i])
+                kv = kv.view(2, B, H, hd)
+                if i > 0:
+                    _rotate_(kv[0], at.rot)
+                at.write(cache.cross_kv[i], kv)
         if not cross_attend:
             return u[0]
         h = u[0]
         for i in range(cfg.n_blocks):
             buf, (keys, values) = cache.cross_kv[i], cache.cross_views[i]
-            if i == 0:
-                q = qkv[0]
+            if i == 0 and q0 is not None:
+                q = q0
             else:
                 q = torch.addmm(P.cross_q[i][1], F.layer_norm(h, (d,), eps=eps),
                                 P.cross_q[i][0])

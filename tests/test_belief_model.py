@@ -244,6 +244,11 @@ def test_normalisation_validation():
         belief.set_normalization(reward_mean=float("nan"))
 
 
+def test_craft_config_rejects_unknown_cross_kv():
+    with pytest.raises(ValueError, match="cross_kv must be one of split, joint, got 'both'"):
+        tiny("craft", cross_kv="both")
+
+
 @pytest.mark.parametrize("name", MODELS)
 def test_context_longer_than_allowed_errors(name):
     belief = tiny(name, max_context_len=8)
