@@ -51,6 +51,8 @@ SETTINGS: dict[str, tuple[str, list[str]]] = {
     "recipe": ("craft", []),
     "recipe-relabel": ("craft", ["--relabel"]),
     "recipe-joint": ("craft", ["--model", "cross_kv=joint"]),
+    "recipe-joint-norope": ("craft", ["--model", "cross_kv=joint", "--model",
+                                      "cross_rope=false"]),
     "gru-paper": ("gru", ["--recipe", "paper"]),
     "gru-recipe": ("gru", []),
     "gru-recipe-relabel": ("gru", ["--relabel"]),

@@ -21,7 +21,9 @@ class CraftConfig(BeliefConfig):
     so its output is a state-weighted average of reward features; "joint" takes both keys and
     values from [u^s_j ; u^r_j], so that the weights can depend on the rewards and the values
     carry the states: a reward-weighted average of where rewards were earned, which is what
-    locating a hidden goal takes.
+    locating a hidden goal takes. `cross_rope` False leaves the cross-attention's queries and
+    keys unrotated (the paper rotates them): where it looks is then decided by content alone,
+    not by how far back a slot is.
     """
 
     d_model: int = 256
@@ -32,6 +34,7 @@ class CraftConfig(BeliefConfig):
     reward_embed_dim: int = 16
     rope_base: float = 10_000.0
     cross_kv: str = "split"  # "split" (paper: keys u^s, values u^r) or "joint" ([u^s ; u^r])
+    cross_rope: bool = True  # RoPE on the cross-attention's queries and keys (the paper's)
 
     def __post_init__(self) -> None:
         super().__post_init__()

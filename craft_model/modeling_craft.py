@@ -139,15 +139,20 @@ class CrossAttentionBlock(AttentionBlock):
     def __init__(self, config: CraftConfig):
         joint = config.cross_kv == "joint"
         super().__init__(config, kv_dim=2 * config.d_model if joint else None)
+        self.rotary = config.cross_rope
 
     def forward(self, x: Tensor, keys: Tensor, values: Tensor, rope: RotaryEmbedding) -> Tensor:
         """x (B, T-1, d): queries at positions 1..T-1; keys, values (B, T-1, d | 2d) at
         0..T-2."""
         pos = torch.arange(x.shape[1], device=x.device)[None]  # (1, T-1)
         a = self.attn
-        q = a.q(self.ln_1(x), rope, pos + 1)
+        h = self.ln_1(x)
+        if self.rotary:
+            q, k = a.q(h, rope, pos + 1), a.k(keys, rope, pos)
+        else:  # position-free: content alone decides where the query looks
+            q, k = a._heads(a.query(h)), a._heads(a.key(keys))
         # a square causal mask over (query i+1, key j) lets query i+1 see keys j <= i
-        x = x + a.attend(q, a.k(keys, rope, pos), a.v(values), is_causal=True)
+        x = x + a.attend(q, k, a.v(values), is_causal=True)
         return x + self.ffn(self.ln_2(x))
 
 
@@ -575,18 +580,20 @@ class CraftBelief(BeliefModel):
             q0, memory = None, torch.cat([u[0], u[1]], -1)  # (B, 2d)
             for i in range(cfg.n_blocks):
                 kv = torch.mm(memory, P.cross_kv[i]).view(B, 2, H, hd).transpose(0, 1)
-                _rotate_(kv[0], at.rot)
+                if cfg.cross_rope:
+                    _rotate_(kv[0], at.rot)
                 at.write(cache.cross_kv[i], kv)
         else:
             qkv = torch.baddbmm(P.cross_qkv[1],
                                 torch.cat([F.layer_norm(u[:1], (d,), eps=eps), u]),
                                 P.cross_qkv[0])  # (3, B, d): block 0's query, keys, values
-            _rotate_(qkv[:2].view(2, B, H, hd), at.rot)
+            if cfg.cross_rope:
+                _rotate_(qkv[:2].view(2, B, H, hd), at.rot)
             q0 = qkv[0]
             for i in range(cfg.n_blocks):
                 kv = qkv[1:] if i == 0 else torch.bmm(u, P.cross_kv[i])
                 kv = kv.view(2, B, H, hd)
-                if i > 0:
+                if i > 0 and cfg.cross_rope:
                     _rotate_(kv[0], at.rot)
                 at.write(cache.cross_kv[i], kv)
         if not cross_attend:
@@ -599,7 +606,8 @@ class CraftBelief(BeliefModel):
             else:
                 q = torch.addmm(P.cross_q[i][1], F.layer_norm(h, (d,), eps=eps),
                                 P.cross_q[i][0])
-                _rotate_(q.view(B, H, hd), at.rot)
+                if cfg.cross_rope:
+                    _rotate_(q.view(B, H, hd), at.rot)
             a = F.scaled_dot_product_attention(
                 q.to(buf.dtype).view(B, H, 1, hd), keys[:, :, :at.cross_len],
                 values[:, :, :at.cross_len], attn_mask=at.cross_mask)
