@@ -33,6 +33,12 @@ IGNORED_KEYS = frozenset({"seed", "out", "device", "workers", "env_workers", "re
                           "show_progress", "checkpoint_every", "experience", "eval_every",
                           "eval_variations", "log_every", "run", "report"})
 
+# What a run's config meant where it lacks a belief config field added since (the field's
+# default, the behaviour before it existed): a run recorded before a field was added and one
+# recorded after, with its default, are seeds of one configuration.
+BELIEF_FIELDS_BEFORE = {"cross_kv": "split", "cross_rope": True}
+BELIEF_CONFIG_KEYS = ("belief_config", "model_config")  # finetune's and pretrain's
+
 
 @dataclass
 class RunRecord:
@@ -137,9 +143,13 @@ def load_runs(paths: Sequence[str | Path], need_metrics: bool = True) -> list[Ru
 
 
 def identity(config: dict) -> str:
-    """The config with ``IGNORED_KEYS`` left out, as a canonical string."""
-    return json.dumps({k: v for k, v in config.items() if k not in IGNORED_KEYS},
-                      sort_keys=True, default=str)
+    """The config with ``IGNORED_KEYS`` left out and the belief config fields it predates
+    filled in (``BELIEF_FIELDS_BEFORE``), as a canonical string."""
+    kept = {k: v for k, v in config.items() if k not in IGNORED_KEYS}
+    for key in BELIEF_CONFIG_KEYS:
+        if isinstance(kept.get(key), dict):
+            kept[key] = {**BELIEF_FIELDS_BEFORE, **kept[key]}
+    return json.dumps(kept, sort_keys=True, default=str)
 
 
 # a trailing seed marker that a common prefix leaves behind: "craft-s", "craft_seed", "craft-"

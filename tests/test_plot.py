@@ -96,6 +96,20 @@ def test_seeds_of_one_config_form_one_group(runs, tmp_path):
     assert len(set(names)) == 2 and names[1] == "again-craft-s0"
 
 
+def test_a_run_recorded_before_a_belief_field_existed_groups_with_its_default(tmp_path):
+    """A belief config field added since (cross_rope) is read as its default where an older
+    run's config lacks it; a run that set it otherwise stays apart."""
+    belief = {"d_model": 256, "cross_kv": "split"}
+    line = [update(1, 1.0, 0.1, 1.0, 0.1, False, {})]
+    made = [write_run(tmp_path / name, {**FINETUNE, "seed": seed, "belief_config": config},
+                      line)
+            for name, seed, config in (("c-s0", 0, belief),
+                                       ("c-s1", 1, {**belief, "cross_rope": True}),
+                                       ("c-s2", 2, {**belief, "cross_rope": False}))]
+    groups = group_runs(load_runs(made))
+    assert [[r.name for r in g.runs] for g in groups] == [["c-s0", "c-s1"], ["c-s2"]]
+
+
 def test_compare_table_is_mean_and_std_over_seeds(runs, tmp_path):
     table = compare_runs(runs, tmp_path / "table.md", last=2)
     assert (tmp_path / "table.md").read_text() == table
