@@ -35,7 +35,8 @@ IGNORED_KEYS = frozenset({"seed", "out", "device", "workers", "env_workers", "re
 
 # What a run's config meant where it lacks a belief config field added since (the field's
 # default, the behaviour before it existed): a run recorded before a field was added and one
-# recorded after, with its default, are seeds of one configuration.
+# recorded after, with its default, are seeds of one configuration. (The CRAFT fields, filled
+# into other models' configs alike, change no comparison between those.)
 BELIEF_FIELDS_BEFORE = {"cross_kv": "split", "cross_rope": True}
 BELIEF_CONFIG_KEYS = ("belief_config", "model_config")  # finetune's and pretrain's
 

@@ -3,6 +3,7 @@ finetune run, with real matplotlib and UMAP."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -12,11 +13,11 @@ import torch
 from conftest import invoke_craft, tiny_sizes
 from PIL import Image
 
-from craft_model import build_belief, save_belief
+from craft_model import CraftConfig, build_belief, save_belief
 from pipelines.compare import compare_runs
 from pipelines.plots import dataset_latents, make_plots, plot_runs
 from pipelines.run_dir import new_checkpoint_dir, publish_checkpoint
-from pipelines.run_groups import group_label, group_runs, load_runs
+from pipelines.run_groups import BELIEF_FIELDS_BEFORE, group_label, group_runs, load_runs
 
 CURVES = {"learning_return.png", "learning_success.png", "final_return_gain.png",
           "final_success_gain.png"}
@@ -108,6 +109,9 @@ def test_a_run_recorded_before_a_belief_field_existed_groups_with_its_default(tm
                                        ("c-s2", 2, {**belief, "cross_rope": False}))]
     groups = group_runs(load_runs(made))
     assert [[r.name for r in g.runs] for g in groups] == [["c-s0", "c-s1"], ["c-s2"]]
+    # the table holds the fields' defaults, so that it cannot drift from the model's config
+    defaults = {f.name: f.default for f in dataclasses.fields(CraftConfig)}
+    assert BELIEF_FIELDS_BEFORE == {k: defaults[k] for k in BELIEF_FIELDS_BEFORE}
 
 
 def test_compare_table_is_mean_and_std_over_seeds(runs, tmp_path):
