@@ -51,6 +51,8 @@ SETTINGS: dict[str, tuple[str, list[str]]] = {
     "recipe": ("craft", []),
     "recipe-relabel": ("craft", ["--relabel"]),
     "recipe-lr3e-4": ("craft", ["--lr", "3e-4"]),
+    "recipe-warmup": ("craft", ["--lr-warmup", "100"]),
+    "recipe-lr3e-4-warmup": ("craft", ["--lr", "3e-4", "--lr-warmup", "100"]),
     "recipe-joint": ("craft", ["--model", "cross_kv=joint"]),
     "recipe-joint-norope": ("craft", ["--model", "cross_kv=joint", "--model",
                                       "cross_rope=false"]),

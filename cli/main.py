@@ -209,6 +209,9 @@ def pretrain(
         help="Also train on each meta-episode's relabelled rewards (datasets of craft collect "
              "--relabel K): 1 + K contexts from the same states.")] = False,
     lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-3,
+    lr_warmup: Annotated[int, typer.Option(
+        help="Updates over which the learning rate rises linearly to --lr (0: constant, as "
+             "the paper).")] = 0,
     device: Annotated[str, typer.Option(
         help="auto, cpu or cuda[:N] (under torchrun: cuda, each process its LOCAL_RANK's "
              "GPU).")] = "auto",
@@ -239,7 +242,8 @@ def pretrain(
 
     values = dict(
         datasets=datasets, out=out, belief=belief, steps=steps, batch_size=batch_size,
-        context_len=context_len, lr=lr, device=device, val_fraction=val_fraction, seed=seed,
+        context_len=context_len, lr=lr, lr_warmup=lr_warmup, device=device,
+        val_fraction=val_fraction, seed=seed,
         resume=resume, state_key=state_key, reward_key=reward_key, decode=decode,
         recipe=recipe, log_every=log_every, checkpoint_every=checkpoint_every,
         model=parse_overrides(model or []))

@@ -62,9 +62,11 @@ from pipelines.training import TRAINER_STATE, elbo_step, resolve_device, to_tens
 
 # Settings a resumed run must share with the run it continues (steps may grow).
 RESUME_IDENTITY = ("datasets", "belief", "batch_size", "context_len", "lr", "val_fraction",
-                   "seed", "state_key", "reward_key", "decode", "model", "recipe", "relabel")
-# what runs from before a setting existed trained with: the paper's ELBO, no relabels
-RESUME_BEFORE = {"recipe": "paper", "relabel": False}
+                   "seed", "state_key", "reward_key", "decode", "model", "recipe", "relabel",
+                   "lr_warmup")
+# what runs from before a setting existed trained with: the paper's ELBO, no relabels, a
+# constant step size
+RESUME_BEFORE = {"recipe": "paper", "relabel": False, "lr_warmup": 0}
 # Named objectives, as belief config overrides applied before --decode and --model. "paper" is
 # the paper's ELBO (each model's own defaults); "goal" is the measured recipe whose latent holds
 # the hidden goal on held-out variations (docs/belief_recipe.md has the sweep behind it).
@@ -85,6 +87,9 @@ class PretrainConfig:
     # also train on each context's relabelled views (datasets of craft collect --relabel K)
     relabel: bool = False
     lr: float = 1e-3  # Adam, the paper's
+    # updates over which the step size rises linearly to lr (0: constant from the first, as the
+    # paper); a transformer's attention can collapse onto a few slots under early large steps
+    lr_warmup: int = 0
     device: str = "auto"  # auto (CUDA with bf16 autocast when present), cpu, cuda, cuda:1
     val_fraction: float = 0.1  # share of task variations held out
     seed: int = 0
@@ -114,6 +119,8 @@ class PretrainConfig:
         check_at_least(self, ("context_len",), 2)
         if not self.lr > 0:
             raise ValueError(f"--lr must be positive, got {self.lr}")
+        if self.lr_warmup < 0:
+            raise ValueError(f"--lr-warmup must be >= 0 updates, got {self.lr_warmup}")
         if not 0 <= self.val_fraction < 1:
             raise ValueError(f"--val-fraction must be in [0, 1), got {self.val_fraction}")
         if self.recipe not in RECIPES:
@@ -270,6 +277,17 @@ def save_checkpoint(run: Path, belief: BeliefModel, optimizer: torch.optim.Optim
     return publish_checkpoint(run, tmp, step)
 
 
+def warmed_lr(lr: float, warmup: int, step: int) -> float:
+    """The step size of update ``step`` (1-based): lr * step / warmup up to ``warmup``, then lr.
+    A function of the step alone, so that a resumed run takes the same steps."""
+    return lr if warmup <= 0 else lr * min(1.0, step / warmup)
+
+
+def set_lr(optimizer: torch.optim.Optimizer, lr: float) -> None:
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+
+
 def restore(run: Path, config: PretrainConfig, device: torch.device, world_size: int = 1):
     """(belief, trainer state) of the run's last checkpoint, for ``--resume``."""
     checkpoint = last_checkpoint(run)
@@ -347,6 +365,8 @@ def _pretrain(config: PretrainConfig, ranks: Ranks, device: torch.device) -> Pat
                       "pretrain") as bar:
         for step in range(start_step + 1, config.steps + 1):
             window = prepared.train_windows(config.batch_size, rng)
+            lr = warmed_lr(config.lr, config.lr_warmup, step)
+            set_lr(optimizer, lr)
             losses = elbo_step(belief, optimizer, to_tensors(window, device), device,
                                objective)
             tokens += int(window.valid.sum())
@@ -355,7 +375,8 @@ def _pretrain(config: PretrainConfig, ranks: Ranks, device: torch.device) -> Pat
                 # the losses of the whole step (the mean over ranks), the tokens of all ranks
                 mean = ranks.mean({**losses, "tokens": tokens}, device)
                 all_tokens = mean.pop("tokens") * ranks.world_size
-                record = {"step": step, **mean, "tokens_per_s": all_tokens / max(elapsed, 1e-9)}
+                record = {"step": step, **mean, "lr": lr,
+                          "tokens_per_s": all_tokens / max(elapsed, 1e-9)}
                 if ranks.main:
                     log.write(record)
                     for k, v in record.items():

@@ -17,7 +17,13 @@ from test_contexts import foreign_dataset
 from test_hub import place_in_hub_cache
 
 from craft_model import load_belief
-from pipelines.pretrain import RESUME_BEFORE, RESUME_IDENTITY, PretrainConfig, pretrain
+from pipelines.pretrain import (
+    RESUME_BEFORE,
+    RESUME_IDENTITY,
+    PretrainConfig,
+    pretrain,
+    warmed_lr,
+)
 from pipelines.run_dir import check_same_settings
 
 TINY = {"d_model": 32, "n_heads": 2, "ffn_dim": 64}
@@ -55,10 +61,11 @@ def test_run_writes_what_it_promises(small_collection, tmp_path):
     assert torch.allclose(belief.state_std[36:39], torch.ones(3))
 
 
-def test_resume_reaches_the_uninterrupted_weights(small_collection, tmp_path):
-    whole = pretrain(tiny([small_collection], tmp_path / "whole"))
-    first = pretrain(tiny([small_collection], tmp_path / "split", steps=3))
-    resumed = pretrain(tiny([small_collection], first, resume=True))
+@pytest.mark.parametrize("lr_warmup", [0, 4])
+def test_resume_reaches_the_uninterrupted_weights(small_collection, tmp_path, lr_warmup):
+    whole = pretrain(tiny([small_collection], tmp_path / "whole", lr_warmup=lr_warmup))
+    first = pretrain(tiny([small_collection], tmp_path / "split", steps=3, lr_warmup=lr_warmup))
+    resumed = pretrain(tiny([small_collection], first, resume=True, lr_warmup=lr_warmup))
     a, b = weights(whole), weights(resumed)
     assert set(a) == set(b) and all(torch.equal(a[k], b[k]) for k in a)
     steps = [json.loads(x)["step"] for x in (resumed / "metrics.jsonl").read_text().splitlines()
@@ -67,7 +74,21 @@ def test_resume_reaches_the_uninterrupted_weights(small_collection, tmp_path):
     with pytest.raises(ValueError, match="exists; pass --resume"):
         pretrain(tiny([small_collection], whole))
     with pytest.raises(ValueError, match="other settings: lr"):
-        pretrain(tiny([small_collection], whole, lr=5e-4, resume=True, steps=9))
+        pretrain(tiny([small_collection], whole, lr=5e-4, resume=True, steps=9,
+                      lr_warmup=lr_warmup))
+
+
+def test_warmup_raises_the_step_size_linearly_then_holds_it(small_collection, tmp_path):
+    assert [warmed_lr(1e-3, 4, s) for s in (1, 2, 4, 5, 100)] == pytest.approx(
+        [2.5e-4, 5e-4, 1e-3, 1e-3, 1e-3])
+    assert warmed_lr(1e-3, 0, 1) == 1e-3
+    warm = pretrain(tiny([small_collection], tmp_path / "warm", lr_warmup=4))
+    logged = [json.loads(x) for x in (warm / "metrics.jsonl").read_text().splitlines()]
+    assert [x["lr"] for x in logged if "loss" in x] == pytest.approx([5e-4, 1e-3, 1e-3])
+    flat = weights(pretrain(tiny([small_collection], tmp_path / "flat")))
+    assert any(not torch.equal(flat[k], v) for k, v in weights(warm).items())
+    with pytest.raises(ValueError, match="--lr-warmup must be >= 0"):
+        tiny([small_collection], tmp_path / "bad", lr_warmup=-1)
 
 
 def test_kill_never_leaves_a_half_written_last(small_collection, tmp_path):
