@@ -34,6 +34,9 @@ from pathlib import Path
 
 # name -> (belief, pretrain flags). "paper" is the paper's ELBO as `craft pretrain --recipe
 # paper` trains it; the others change one lever at a time or combine the ones that helped.
+# CRAFT's "recipe*" rows ran at the paper's step size, CRAFT's default before the sweep moved
+# it to 3e-4 ("recipe-lr3e-4" is today's default): they keep it, so that each row reruns as it ran.
+PAPER_LR = ["--lr", "1e-3"]
 SETTINGS: dict[str, tuple[str, list[str]]] = {
     "paper": ("craft", ["--recipe", "paper"]),
     "decode-all": ("craft", ["--recipe", "paper", "--decode", "all"]),
@@ -48,13 +51,13 @@ SETTINGS: dict[str, tuple[str, list[str]]] = {
     "all-next-raw": ("craft", ["--recipe", "paper", "--decode", "all", "--model",
                                "reward_decoder_next_state=true", "--model",
                                "reward_targets=raw"]),
-    "recipe": ("craft", []),
-    "recipe-relabel": ("craft", ["--relabel"]),
+    "recipe": ("craft", PAPER_LR),
+    "recipe-relabel": ("craft", [*PAPER_LR, "--relabel"]),
     "recipe-lr3e-4": ("craft", ["--lr", "3e-4"]),
-    "recipe-warmup": ("craft", ["--lr-warmup", "100"]),
+    "recipe-warmup": ("craft", [*PAPER_LR, "--lr-warmup", "100"]),
     "recipe-lr3e-4-warmup": ("craft", ["--lr", "3e-4", "--lr-warmup", "100"]),
-    "recipe-joint": ("craft", ["--model", "cross_kv=joint"]),
-    "recipe-joint-norope": ("craft", ["--model", "cross_kv=joint", "--model",
+    "recipe-joint": ("craft", [*PAPER_LR, "--model", "cross_kv=joint"]),
+    "recipe-joint-norope": ("craft", [*PAPER_LR, "--model", "cross_kv=joint", "--model",
                                       "cross_rope=false"]),
     "gru-paper": ("gru", ["--recipe", "paper"]),
     "gru-recipe": ("gru", []),

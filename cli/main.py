@@ -208,7 +208,9 @@ def pretrain(
     relabel: Annotated[bool, typer.Option(
         help="Also train on each meta-episode's relabelled rewards (datasets of craft collect "
              "--relabel K): 1 + K contexts from the same states.")] = False,
-    lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-3,
+    lr: Annotated[float | None, typer.Option(
+        help="Adam learning rate (default: 3e-4 for craft under --recipe goal, else 1e-3, the "
+             "paper's).")] = None,
     lr_warmup: Annotated[int, typer.Option(
         help="Updates over which the learning rate rises linearly to --lr (0: constant, as "
              "the paper).")] = 0,

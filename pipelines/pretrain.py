@@ -74,6 +74,17 @@ RECIPES: dict[str, dict] = {
     "paper": {},
     "goal": {"decode": "all", "reward_decoder_next_state": True, "beta_kl": 0.01},
 }
+PAPER_LR = 1e-3  # the belief's Adam step size in the paper's table
+# A recipe's step size per model type, where it is not the paper's. Under "goal", CRAFT at 3e-4
+# carried more of a held-out goal across the episode reset than at 1e-3 on each of 3
+# pretraining seeds, the GRU less on 2 of 2 (docs/belief_recipe.md); VariBAD and craft-sd
+# were not measured and keep the paper's.
+RECIPE_LR: dict[str, dict[str, float]] = {"goal": {"craft": 3e-4}}
+
+
+def default_lr(recipe: str, belief: str) -> float:
+    """``--lr`` when not given: the recipe's step size for the model type."""
+    return RECIPE_LR.get(recipe, {}).get(belief, PAPER_LR)
 
 
 @dataclass
@@ -86,7 +97,7 @@ class PretrainConfig:
     context_len: int | None = None  # tokens per window; None: a whole meta-episode
     # also train on each context's relabelled views (datasets of craft collect --relabel K)
     relabel: bool = False
-    lr: float = 1e-3  # Adam, the paper's
+    lr: float | None = None  # Adam; None: the recipe's for the model type (default_lr)
     # updates over which the step size rises linearly to lr (0: constant from the first, as the
     # paper); a transformer's attention can collapse onto a few slots under early large steps
     lr_warmup: int = 0
@@ -117,14 +128,16 @@ class PretrainConfig:
         check_at_least(self, ("steps", "batch_size", "log_every", "checkpoint_every",
                               "val_windows"))
         check_at_least(self, ("context_len",), 2)
+        if self.recipe not in RECIPES:
+            raise ValueError(f"unknown --recipe {self.recipe!r}; valid: {', '.join(RECIPES)}")
+        if self.lr is None:
+            self.lr = default_lr(self.recipe, self.belief)
         if not self.lr > 0:
             raise ValueError(f"--lr must be positive, got {self.lr}")
         if self.lr_warmup < 0:
             raise ValueError(f"--lr-warmup must be >= 0 updates, got {self.lr_warmup}")
         if not 0 <= self.val_fraction < 1:
             raise ValueError(f"--val-fraction must be in [0, 1), got {self.val_fraction}")
-        if self.recipe not in RECIPES:
-            raise ValueError(f"unknown --recipe {self.recipe!r}; valid: {', '.join(RECIPES)}")
         if self.decode not in (None, "next", "all"):
             raise ValueError(f"--decode must be next or all, got {self.decode!r}")
         resolve_device(self.device)

@@ -82,10 +82,10 @@ def test_warmup_raises_the_step_size_linearly_then_holds_it(small_collection, tm
     assert [warmed_lr(1e-3, 4, s) for s in (1, 2, 4, 5, 100)] == pytest.approx(
         [2.5e-4, 5e-4, 1e-3, 1e-3, 1e-3])
     assert warmed_lr(1e-3, 0, 1) == 1e-3
-    warm = pretrain(tiny([small_collection], tmp_path / "warm", lr_warmup=4))
+    warm = pretrain(tiny([small_collection], tmp_path / "warm", lr=1e-3, lr_warmup=4))
     logged = [json.loads(x) for x in (warm / "metrics.jsonl").read_text().splitlines()]
     assert [x["lr"] for x in logged if "loss" in x] == pytest.approx([5e-4, 1e-3, 1e-3])
-    flat = weights(pretrain(tiny([small_collection], tmp_path / "flat")))
+    flat = weights(pretrain(tiny([small_collection], tmp_path / "flat", lr=1e-3)))
     assert any(not torch.equal(flat[k], v) for k, v in weights(warm).items())
     with pytest.raises(ValueError, match="--lr-warmup must be >= 0"):
         tiny([small_collection], tmp_path / "bad", lr_warmup=-1)
@@ -186,6 +186,22 @@ def test_probe_command_and_eval_probe(tmp_path):
     # default positions 1, 10, 100, ...: those beyond the 60-frame contexts are left out
     assert text.splitlines()[1].split() == ["metric", "p=1", "p=10"]
     assert "goal_r2_mean" in text
+
+
+def test_the_step_size_defaults_to_the_recipes_for_the_model_type(tmp_path):
+    def lr(**kw):
+        return PretrainConfig(datasets=["d"], out=tmp_path, **kw).lr
+
+    assert lr() == 3e-4  # craft under the goal recipe
+    assert lr(belief="gru") == lr(belief="varibad") == lr(belief="craft-sd") == 1e-3
+    assert lr(recipe="paper") == 1e-3  # the paper's ELBO with the paper's step size
+    assert lr(lr=5e-4) == lr(belief="gru", lr=5e-4) == 5e-4  # given, it wins
+    # a CRAFT run recorded at the paper's step size resumes only when asked for it
+    recorded = PretrainConfig(datasets=["d"], out=tmp_path, lr=1e-3)
+    (tmp_path / "config.json").write_text(json.dumps(recorded.to_json()))
+    with pytest.raises(ValueError, match="lr 0.001 \\(asked 0.0003\\)"):
+        check_same_settings(tmp_path, PretrainConfig(datasets=["d"], out=tmp_path).to_json(),
+                            RESUME_IDENTITY, RESUME_BEFORE)
 
 
 def test_a_run_from_before_the_recipe_resumes_as_the_paper_elbo_it_was(tmp_path):
