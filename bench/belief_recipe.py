@@ -35,7 +35,7 @@ from pathlib import Path
 # name -> (belief, pretrain flags). "paper" is the paper's ELBO as `craft pretrain --recipe
 # paper` trains it; the others change one lever at a time or combine the ones that helped.
 # CRAFT's "recipe*" rows ran at the paper's step size, CRAFT's default before the sweep moved
-# it to 3e-4 ("recipe-lr3e-4" is today's default): they keep it, so that each row reruns as it ran.
+# it to 1e-4 ("recipe-lr1e-4" is today's default): they keep it, so each row reruns as it ran.
 PAPER_LR = ["--lr", "1e-3"]
 SETTINGS: dict[str, tuple[str, list[str]]] = {
     "paper": ("craft", ["--recipe", "paper"]),
@@ -54,15 +54,21 @@ SETTINGS: dict[str, tuple[str, list[str]]] = {
     "recipe": ("craft", PAPER_LR),
     "recipe-relabel": ("craft", [*PAPER_LR, "--relabel"]),
     "recipe-lr3e-4": ("craft", ["--lr", "3e-4"]),
+    "recipe-lr1e-4": ("craft", ["--lr", "1e-4"]),
+    "recipe-lr3e-5": ("craft", ["--lr", "3e-5"]),
+    "recipe-2blocks": ("craft", ["--lr", "3e-4", "--model", "n_blocks=2"]),
     "recipe-warmup": ("craft", [*PAPER_LR, "--lr-warmup", "100"]),
     "recipe-lr3e-4-warmup": ("craft", ["--lr", "3e-4", "--lr-warmup", "100"]),
     "recipe-joint": ("craft", [*PAPER_LR, "--model", "cross_kv=joint"]),
+    "recipe-joint-lr3e-4": ("craft", ["--lr", "3e-4", "--model", "cross_kv=joint"]),
     "recipe-joint-norope": ("craft", [*PAPER_LR, "--model", "cross_kv=joint", "--model",
                                       "cross_rope=false"]),
     "gru-paper": ("gru", ["--recipe", "paper"]),
     "gru-recipe": ("gru", []),
     "gru-recipe-relabel": ("gru", ["--relabel"]),
     "gru-recipe-lr3e-4": ("gru", ["--lr", "3e-4"]),
+    "gru-recipe-lr1e-4": ("gru", ["--lr", "1e-4"]),
+    "gru-recipe-lr3e-3": ("gru", ["--lr", "3e-3"]),
     "varibad": ("varibad", ["--recipe", "paper"]),
     "varibad-recipe": ("varibad", []),
 }

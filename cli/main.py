@@ -209,7 +209,7 @@ def pretrain(
         help="Also train on each meta-episode's relabelled rewards (datasets of craft collect "
              "--relabel K): 1 + K contexts from the same states.")] = False,
     lr: Annotated[float | None, typer.Option(
-        help="Adam learning rate (default: 3e-4 for craft under --recipe goal, else 1e-3, the "
+        help="Adam learning rate (default: 1e-4 for craft under --recipe goal, else 1e-3, the "
              "paper's).")] = None,
     lr_warmup: Annotated[int, typer.Option(
         help="Updates over which the learning rate rises linearly to --lr (0: constant, as "

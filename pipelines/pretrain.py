@@ -75,11 +75,11 @@ RECIPES: dict[str, dict] = {
     "goal": {"decode": "all", "reward_decoder_next_state": True, "beta_kl": 0.01},
 }
 PAPER_LR = 1e-3  # the belief's Adam step size in the paper's table
-# A recipe's step size per model type, where it is not the paper's. Under "goal", CRAFT at 3e-4
-# carried more of a held-out goal across the episode reset than at 1e-3 on each of 3
-# pretraining seeds, the GRU less on 2 of 2 (docs/belief_recipe.md); VariBAD and craft-sd
-# were not measured and keep the paper's.
-RECIPE_LR: dict[str, dict[str, float]] = {"goal": {"craft": 3e-4}}
+# A recipe's step size per model type, where it is not the paper's. Under "goal", CRAFT at 1e-4
+# and 3e-4 carried more of a held-out goal across the episode reset than at 1e-3 on each of 3
+# pretraining seeds, and its attention no longer collapses onto a few slots; the GRU did best
+# at 1e-3 (docs/belief_recipe.md). VariBAD and craft-sd were not measured: the paper's.
+RECIPE_LR: dict[str, dict[str, float]] = {"goal": {"craft": 1e-4}}
 
 
 def default_lr(recipe: str, belief: str) -> float:

@@ -192,14 +192,14 @@ def test_the_step_size_defaults_to_the_recipes_for_the_model_type(tmp_path):
     def lr(**kw):
         return PretrainConfig(datasets=["d"], out=tmp_path, **kw).lr
 
-    assert lr() == 3e-4  # craft under the goal recipe
+    assert lr() == 1e-4  # craft under the goal recipe
     assert lr(belief="gru") == lr(belief="varibad") == lr(belief="craft-sd") == 1e-3
     assert lr(recipe="paper") == 1e-3  # the paper's ELBO with the paper's step size
     assert lr(lr=5e-4) == lr(belief="gru", lr=5e-4) == 5e-4  # given, it wins
     # a CRAFT run recorded at the paper's step size resumes only when asked for it
     recorded = PretrainConfig(datasets=["d"], out=tmp_path, lr=1e-3)
     (tmp_path / "config.json").write_text(json.dumps(recorded.to_json()))
-    with pytest.raises(ValueError, match="lr 0.001 \\(asked 0.0003\\)"):
+    with pytest.raises(ValueError, match="lr 0.001 \\(asked 0.0001\\)"):
         check_same_settings(tmp_path, PretrainConfig(datasets=["d"], out=tmp_path).to_json(),
                             RESUME_IDENTITY, RESUME_BEFORE)
 
