@@ -10,12 +10,14 @@ policy can find it only through the rewards. For each task the script
 
 1. collects scripted meta-episodes of the ML1 training variations (50, ``--episodes-per-meta``
    episodes of ``--max-steps``; action noise 0, 0.5, 1, 2, cycled) and uniform-random ones,
-2. pretrains ``craft`` and ``gru`` on both with ``craft pretrain``'s default recipe,
+2. pretrains the beliefs the systems need (``BELIEFS``) on both with ``craft pretrain``'s
+   default recipe,
 3. trains every system of ``--systems`` for each of ``--ppo-seeds``, the same frames and
    environments for all, ``--jobs`` runs at a time (one core each): ``none`` (plain PPO on the
    state), ``oracle`` (the hidden goal in place of a belief: the ceiling), ``craft-frozen`` and
-   ``gru-frozen`` (the pretrained beliefs, frozen) and ``craft-finetune`` (pretrained, then
-   its online ELBO),
+   ``gru-frozen`` (the pretrained beliefs, frozen), ``craft-finetune`` (pretrained, then its
+   online ELBO) and ``craft-lr1e-4-frozen`` (CRAFT pretrained at the step size that
+   docs/belief_recipe.md found better for it),
 4. scores every run with ``craft evaluate --split test``: the ML1 test variations, goals never
    trained on, mean action, one meta-episode of n_H episodes per variation,
 5. prints, and writes to ``OUT/learning_check.md`` (and ``--doc``), per task and system the
@@ -43,12 +45,23 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+# belief key -> (model type, extra `craft pretrain` flags); each is pretrained into
+# OUT/TASK/pretrain-KEY with the default recipe and these flags
+BELIEFS = {
+    # the paper's step size, CRAFT's default when docs/learning_check.md's craft rows ran
+    "craft": ("craft", ["--lr", "1e-3"]),
+    "gru": ("gru", []),
+    # a smaller step size, which docs/belief_recipe.md measured to carry more of the goal
+    "craft-lr1e-4": ("craft", ["--lr", "1e-4"]),
+}
+# system -> (`craft finetune` flags, the belief key it starts from or None)
 SYSTEMS = {
-    "none": ["--belief", "none"],
-    "oracle": ["--belief", "oracle"],
-    "craft-frozen": ["--belief", "craft", "--belief-mode", "frozen"],
-    "craft-finetune": ["--belief", "craft", "--belief-mode", "finetune"],
-    "gru-frozen": ["--belief", "gru", "--belief-mode", "frozen"],
+    "none": (["--belief", "none"], None),
+    "oracle": (["--belief", "oracle"], None),
+    "craft-frozen": (["--belief", "craft", "--belief-mode", "frozen"], "craft"),
+    "craft-finetune": (["--belief", "craft", "--belief-mode", "finetune"], "craft"),
+    "gru-frozen": (["--belief", "gru", "--belief-mode", "frozen"], "gru"),
+    "craft-lr1e-4-frozen": (["--belief", "craft", "--belief-mode", "frozen"], "craft-lr1e-4"),
 }
 # evaluate's figures (report["test"]) in the table's order
 FIGURES = ("success", "return", "final_success", "final_return", "final_minus_mean_success",
@@ -155,6 +168,9 @@ def bars(task: str, rows: dict[str, list[dict]]) -> list[str]:
     if rows.get("gru-frozen"):
         lines.append(f"- {task}: craft-frozen S_f {s_f['craft-frozen']:.3f} against gru-frozen "
                      f"{s_f['gru-frozen']:.3f} (same recipe, same data)")
+    if rows.get("craft-lr1e-4-frozen"):
+        lines.append(f"- {task}: craft-lr1e-4-frozen S_f {s_f['craft-lr1e-4-frozen']:.3f} "
+                     "(pretrained at --lr 1e-4)")
     return lines
 
 
@@ -174,12 +190,13 @@ def prepare(task: str, out: Path, args, log: Path) -> dict[str, Path]:
                         "--workers", 1, "--seed", args.seed, "--quiet",
                         *(["--resume"] if random.exists() else [])])
     run_all(collect, args.jobs, log)
-    beliefs = {"craft": out / "pretrain-craft", "gru": out / "pretrain-gru"}
-    wanted = {s.split("-")[0] for s in args.systems} & set(beliefs)
-    run_all([["pretrain", scripted, random, "--out", beliefs[b], "--belief", b, "--steps",
-              args.pretrain_steps, "--batch-size", 10, "--checkpoint-every", 100, "--seed",
-              args.seed, "--quiet", *(["--resume"] if beliefs[b].exists() else [])]
-             for b in sorted(wanted) if not (beliefs[b] / "eval.json").exists()], args.jobs, log)
+    wanted = sorted({SYSTEMS[s][1] for s in args.systems} - {None})
+    beliefs = {b: out / f"pretrain-{b}" for b in wanted}
+    run_all([["pretrain", scripted, random, "--out", beliefs[b], "--belief", BELIEFS[b][0],
+              "--steps", args.pretrain_steps, "--batch-size", 10, "--checkpoint-every", 100,
+              "--seed", args.seed, "--quiet", *BELIEFS[b][1],
+              *(["--resume"] if beliefs[b].exists() else [])]
+             for b in wanted if not (beliefs[b] / "eval.json").exists()], args.jobs, log)
     return beliefs
 
 
@@ -223,11 +240,10 @@ def main() -> None:
                 runs[task, system, seed] = run
                 if finished(run, frames):
                     continue
-                init = beliefs.get(system.split("-")[0])
+                flags, belief = SYSTEMS[system]
                 commands.append([
-                    "finetune", "--out", run, *SYSTEMS[system],
-                    *(["--belief-init", init] if init and "--belief-mode" in SYSTEMS[system]
-                      else []),
+                    "finetune", "--out", run, *flags,
+                    *(["--belief-init", beliefs[belief]] if belief else []),
                     "--benchmark", task, "--frames", args.frames, "--num-envs", args.num_envs,
                     *shape, "--workers", 1, "--seed", seed, "--checkpoint-every", 10,
                     "--ppo", f"preset={args.ppo_preset}", "--quiet",
