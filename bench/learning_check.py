@@ -54,6 +54,9 @@ BELIEFS = {
     # a smaller step size, which docs/belief_recipe.md measured to carry more of the goal
     "craft-lr1e-4": ("craft", ["--lr", "1e-4"]),
 }
+# what the bars say of a belief system beside craft-frozen
+BELIEF_NOTES = {"gru-frozen": "the same recipe", "craft-finetune": "then its online ELBO",
+                "craft-lr1e-4-frozen": "pretrained at --lr 1e-4"}
 # system -> (`craft finetune` flags, the belief key it starts from or None)
 SYSTEMS = {
     "none": (["--belief", "none"], None),
@@ -153,8 +156,8 @@ def bars(task: str, rows: dict[str, list[dict]]) -> list[str]:
     s_f = {s: np.mean([r["final_success"] for r in v]) for s, v in rows.items() if v}
     lines = [f"- {task}: craft-frozen S_f - none S_f = {s_f['craft-frozen'] - s_f['none']:+.3f} "
              "(bar >= +0.15 on reach-v3)"]
+    gap = s_f["oracle"] - s_f["none"] if rows.get("oracle") else float("nan")
     if rows.get("oracle"):
-        gap = s_f["oracle"] - s_f["none"]
         closed = (s_f["craft-frozen"] - s_f["none"]) / gap if abs(gap) > 1e-9 else float("nan")
         lines.append(f"- {task}: oracle S_f - none S_f = {gap:+.3f}; gap closed by craft-frozen "
                      f"{closed:+.2f} (bar >= 0.5 on reach-v3)")
@@ -165,12 +168,13 @@ def bars(task: str, rows: dict[str, list[dict]]) -> list[str]:
                  f"{', '.join(f'{g:+.1f}' for g in craft_gain)} (none: "
                  f"{', '.join(f'{g:+.1f}' for g in none_gain)}); > 0 on every seed: "
                  f"{all(g > 0 for g in craft_gain)}, above none's on every seed: {above}")
-    if rows.get("gru-frozen"):
-        lines.append(f"- {task}: craft-frozen S_f {s_f['craft-frozen']:.3f} against gru-frozen "
-                     f"{s_f['gru-frozen']:.3f} (same recipe, same data)")
-    if rows.get("craft-lr1e-4-frozen"):
-        lines.append(f"- {task}: craft-lr1e-4-frozen S_f {s_f['craft-lr1e-4-frozen']:.3f} "
-                     "(pretrained at --lr 1e-4)")
+    for system in [s for s in rows if rows[s] and s not in ("none", "oracle", "craft-frozen")]:
+        gains = ", ".join(f"{r['final_minus_mean_return']:+.1f}" for r in rows[system])
+        closed = ((s_f[system] - s_f["none"]) / gap if rows.get("oracle") and abs(gap) > 1e-9
+                  else float("nan"))
+        lines.append(f"- {task}: {system} S_f {s_f[system]:.3f} against craft-frozen "
+                     f"{s_f['craft-frozen']:.3f} (same data and PPO; {BELIEF_NOTES[system]}); "
+                     f"gap closed {closed:+.2f}; R_f - mean R per seed {gains}")
     return lines
 
 
