@@ -36,7 +36,7 @@ from pathlib import Path
 # paper` trains it; the others change one lever at a time or combine the ones that helped.
 # CRAFT's "recipe*" rows ran at the paper's step size, CRAFT's default before the sweep moved
 # it to 1e-4 ("recipe-lr1e-4" is today's default): they keep it, so each row reruns as it ran.
-PAPER_LR = ["--lr", "1e-3"]
+AT_PAPER_LR = ["--lr", "1e-3"]
 SETTINGS: dict[str, tuple[str, list[str]]] = {
     "paper": ("craft", ["--recipe", "paper"]),
     "decode-all": ("craft", ["--recipe", "paper", "--decode", "all"]),
@@ -51,17 +51,17 @@ SETTINGS: dict[str, tuple[str, list[str]]] = {
     "all-next-raw": ("craft", ["--recipe", "paper", "--decode", "all", "--model",
                                "reward_decoder_next_state=true", "--model",
                                "reward_targets=raw"]),
-    "recipe": ("craft", PAPER_LR),
-    "recipe-relabel": ("craft", [*PAPER_LR, "--relabel"]),
+    "recipe": ("craft", AT_PAPER_LR),
+    "recipe-relabel": ("craft", [*AT_PAPER_LR, "--relabel"]),
     "recipe-lr3e-4": ("craft", ["--lr", "3e-4"]),
     "recipe-lr1e-4": ("craft", ["--lr", "1e-4"]),
     "recipe-lr3e-5": ("craft", ["--lr", "3e-5"]),
     "recipe-2blocks": ("craft", ["--lr", "3e-4", "--model", "n_blocks=2"]),
-    "recipe-warmup": ("craft", [*PAPER_LR, "--lr-warmup", "100"]),
+    "recipe-warmup": ("craft", [*AT_PAPER_LR, "--lr-warmup", "100"]),
     "recipe-lr3e-4-warmup": ("craft", ["--lr", "3e-4", "--lr-warmup", "100"]),
-    "recipe-joint": ("craft", [*PAPER_LR, "--model", "cross_kv=joint"]),
+    "recipe-joint": ("craft", [*AT_PAPER_LR, "--model", "cross_kv=joint"]),
     "recipe-joint-lr3e-4": ("craft", ["--lr", "3e-4", "--model", "cross_kv=joint"]),
-    "recipe-joint-norope": ("craft", [*PAPER_LR, "--model", "cross_kv=joint", "--model",
+    "recipe-joint-norope": ("craft", [*AT_PAPER_LR, "--model", "cross_kv=joint", "--model",
                                       "cross_rope=false"]),
     "gru-paper": ("gru", ["--recipe", "paper"]),
     "gru-recipe": ("gru", []),

@@ -10,8 +10,8 @@ policy can find it only through the rewards. For each task the script
 
 1. collects scripted meta-episodes of the ML1 training variations (50, ``--episodes-per-meta``
    episodes of ``--max-steps``; action noise 0, 0.5, 1, 2, cycled) and uniform-random ones,
-2. pretrains the beliefs the systems need (``BELIEFS``) on both with ``craft pretrain``'s
-   default recipe,
+2. pretrains the beliefs the systems need (``BELIEFS``: each one's model type and extra
+   flags) on both with ``craft pretrain``'s goal recipe,
 3. trains every system of ``--systems`` for each of ``--ppo-seeds``, the same frames and
    environments for all, ``--jobs`` runs at a time (one core each): ``none`` (plain PPO on the
    state), ``oracle`` (the hidden goal in place of a belief: the ceiling), ``craft-frozen`` and
@@ -46,7 +46,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 # belief key -> (model type, extra `craft pretrain` flags); each is pretrained into
-# OUT/TASK/pretrain-KEY with the default recipe and these flags
+# OUT/TASK/pretrain-KEY with the goal recipe and these flags
 BELIEFS = {
     # the paper's step size, CRAFT's default when docs/learning_check.md's craft rows ran
     "craft": ("craft", ["--lr", "1e-3"]),
@@ -154,13 +154,16 @@ def bars(task: str, rows: dict[str, list[dict]]) -> list[str]:
     if not rows.get("none") or not rows.get("craft-frozen"):
         return []
     s_f = {s: np.mean([r["final_success"] for r in v]) for s, v in rows.items() if v}
+    gap = s_f["oracle"] - s_f["none"] if "oracle" in s_f else float("nan")
+
+    def closed(system: str) -> float:
+        return (s_f[system] - s_f["none"]) / gap if abs(gap) > 1e-9 else float("nan")
+
     lines = [f"- {task}: craft-frozen S_f - none S_f = {s_f['craft-frozen'] - s_f['none']:+.3f} "
              "(bar >= +0.15 on reach-v3)"]
-    gap = s_f["oracle"] - s_f["none"] if rows.get("oracle") else float("nan")
-    if rows.get("oracle"):
-        closed = (s_f["craft-frozen"] - s_f["none"]) / gap if abs(gap) > 1e-9 else float("nan")
+    if "oracle" in s_f:
         lines.append(f"- {task}: oracle S_f - none S_f = {gap:+.3f}; gap closed by craft-frozen "
-                     f"{closed:+.2f} (bar >= 0.5 on reach-v3)")
+                     f"{closed('craft-frozen'):+.2f} (bar >= 0.5 on reach-v3)")
     craft_gain = [r["final_minus_mean_return"] for r in rows["craft-frozen"]]
     none_gain = [r["final_minus_mean_return"] for r in rows["none"]]
     above = all(c > n for c, n in zip(craft_gain, none_gain, strict=True))
@@ -170,11 +173,9 @@ def bars(task: str, rows: dict[str, list[dict]]) -> list[str]:
                  f"{all(g > 0 for g in craft_gain)}, above none's on every seed: {above}")
     for system in [s for s in rows if rows[s] and s not in ("none", "oracle", "craft-frozen")]:
         gains = ", ".join(f"{r['final_minus_mean_return']:+.1f}" for r in rows[system])
-        closed = ((s_f[system] - s_f["none"]) / gap if rows.get("oracle") and abs(gap) > 1e-9
-                  else float("nan"))
         lines.append(f"- {task}: {system} S_f {s_f[system]:.3f} against craft-frozen "
                      f"{s_f['craft-frozen']:.3f} (same data and PPO; {BELIEF_NOTES[system]}); "
-                     f"gap closed {closed:+.2f}; R_f - mean R per seed {gains}")
+                     f"gap closed {closed(system):+.2f}; R_f - mean R per seed {gains}")
     return lines
 
 
@@ -272,7 +273,8 @@ def main() -> None:
              f"{args.max_steps} steps per meta-episode, {frames:,} frames per run, PPO preset "
              f"`{args.ppo_preset}`, PPO seeds {' '.join(map(str, args.ppo_seeds))} (data and "
              f"pretraining seed {args.seed}); beliefs pretrained with `craft pretrain`'s "
-             f"default recipe for {args.pretrain_steps} updates on the ML1 training variations. "
+             f"goal recipe for {args.pretrain_steps} updates on the ML1 training variations "
+             "(the flags each adds: `BELIEFS`). "
              f"This invocation: {time.perf_counter() - start:,.0f} s (it skips what an earlier "
              "one finished).", ""]
     summary: dict = {}
