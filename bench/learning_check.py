@@ -61,11 +61,19 @@ BELIEF_NOTES = {"gru-frozen": "the same recipe", "craft-finetune": "then its onl
 SYSTEMS = {
     "none": (["--belief", "none"], None),
     "oracle": (["--belief", "oracle"], None),
+    # the goal seen through an error of this std (metres) per meta-episode: what a belief of
+    # that precision could give (reach-v3's goals: std 0.058, 0.029, 0.072 m per axis)
+    "oracle-noise0.02": (["--belief", "oracle", "--oracle-noise", "0.02"], None),
+    "oracle-noise0.05": (["--belief", "oracle", "--oracle-noise", "0.05"], None),
+    "oracle-noise0.1": (["--belief", "oracle", "--oracle-noise", "0.1"], None),
     "craft-frozen": (["--belief", "craft", "--belief-mode", "frozen"], "craft"),
     "craft-finetune": (["--belief", "craft", "--belief-mode", "finetune"], "craft"),
     "gru-frozen": (["--belief", "gru", "--belief-mode", "frozen"], "gru"),
     "craft-lr1e-4-frozen": (["--belief", "craft", "--belief-mode", "frozen"], "craft-lr1e-4"),
 }
+# the noisy oracles: system -> the std of their goal's error
+ORACLE_NOISE = {s: float(flags[-1]) for s, (flags, _) in SYSTEMS.items()
+                if "--oracle-noise" in flags}
 # evaluate's figures (report["test"]) in the table's order
 FIGURES = ("success", "return", "final_success", "final_return", "final_minus_mean_success",
            "final_minus_mean_return")
@@ -134,7 +142,9 @@ def table(rows: dict[str, list[dict]], systems: list[str]) -> list[str]:
             digits = 1 if "return" in figure else 3
             sign = "+" if figure.startswith("final_minus") else ""
             cells.append(f"{m:{sign}.{digits}f} ± {sd:.{digits}f}")
-        label = "oracle (goal given)" if system == "oracle" else system
+        label = {"oracle": "oracle (goal given)"}.get(system, system)
+        if system in ORACLE_NOISE:
+            label += f" (goal given, error std {ORACLE_NOISE[system]} m)"
         lines.append(f"| {label} | {len(rows[system])} | " + " | ".join(cells)
                      + f" | {gap_closed(means, system)} |")
     return lines
@@ -151,7 +161,7 @@ def gap_closed(means: dict, system: str) -> str:
 
 def bars(task: str, rows: dict[str, list[dict]]) -> list[str]:
     """The issue's bars on the held-out test variations, where the systems ran."""
-    if not rows.get("none") or not rows.get("craft-frozen"):
+    if not rows.get("none"):
         return []
     s_f = {s: np.mean([r["final_success"] for r in v]) for s, v in rows.items() if v}
     gap = s_f["oracle"] - s_f["none"] if "oracle" in s_f else float("nan")
@@ -159,6 +169,11 @@ def bars(task: str, rows: dict[str, list[dict]]) -> list[str]:
     def closed(system: str) -> float:
         return (s_f[system] - s_f["none"]) / gap if abs(gap) > 1e-9 else float("nan")
 
+    noisy = [f"- {task}: {system} (the goal seen with an error of std {ORACLE_NOISE[system]} m) "
+             f"S_f {s_f[system]:.3f}; gap closed {closed(system):+.2f}"
+             for system in s_f if system in ORACLE_NOISE]
+    if "craft-frozen" not in s_f:  # only the references and noisy oracles ran
+        return noisy
     lines = [f"- {task}: craft-frozen S_f - none S_f = {s_f['craft-frozen'] - s_f['none']:+.3f} "
              "(bar >= +0.15 on reach-v3)"]
     if "oracle" in s_f:
@@ -171,7 +186,8 @@ def bars(task: str, rows: dict[str, list[dict]]) -> list[str]:
                  f"{', '.join(f'{g:+.1f}' for g in craft_gain)} (none: "
                  f"{', '.join(f'{g:+.1f}' for g in none_gain)}); > 0 on every seed: "
                  f"{all(g > 0 for g in craft_gain)}, above none's on every seed: {above}")
-    for system in [s for s in rows if rows[s] and s not in ("none", "oracle", "craft-frozen")]:
+    lines += noisy
+    for system in [s for s in rows if rows[s] and s in BELIEF_NOTES]:
         gains = ", ".join(f"{r['final_minus_mean_return']:+.1f}" for r in rows[system])
         lines.append(f"- {task}: {system} S_f {s_f[system]:.3f} against craft-frozen "
                      f"{s_f['craft-frozen']:.3f} (same data and PPO; {BELIEF_NOTES[system]}); "

@@ -297,6 +297,9 @@ def finetune(
     belief_mode: Annotated[str, typer.Option(
         help="frozen, finetune (pretrained, then online ELBO) or scratch (the paper's).")] =
         "scratch",
+    oracle_noise: Annotated[float, typer.Option(
+        help="With --belief oracle: the std (metres) of Gaussian noise on the goal it reads, "
+        "drawn once per meta-episode (an oracle that knows the goal only so well).")] = 0.0,
     benchmark: Annotated[str, typer.Option(
         help="ML10, ML45, MT50 or one task such as reach-v3 (ML1); its training tasks.")] =
         "ML10",
@@ -343,7 +346,8 @@ def finetune(
     from pipelines.rl.finetune import finetune as run_finetune
 
     values = dict(out=out, belief=belief, belief_init=belief_init, belief_mode=belief_mode,
-                  benchmark=benchmark, variations=variations, frames=frames, num_envs=num_envs,
+                  oracle_noise=oracle_noise, benchmark=benchmark, variations=variations,
+                  frames=frames, num_envs=num_envs,
                   episodes_per_meta=episodes_per_meta, max_steps=max_steps, workers=workers,
                   step_groups=step_groups, backend=backend, ray_address=ray_address,
                   seed=seed, device=device, belief_kv_dtype=belief_kv_dtype,
@@ -364,7 +368,8 @@ def finetune(
         typer.echo(f"interrupted; continue with the same command and --resume "
                    f"(from {settings.out}/checkpoints/last)", err=True)
         raise typer.Exit(130) from None
-    typer.echo(f"run in {run}: checkpoints/last, metrics.jsonl, experience/")
+    typer.echo(f"run in {run}: checkpoints/last, metrics.jsonl"
+               + (", experience/" if settings.experience else ""))
 
 
 @app.command()

@@ -21,6 +21,10 @@ class PolicyConfig:
     # "belief": the belief's (mu, sigma), 2 x belief_dim wide; "goal": the hidden goal itself
     # (belief_dim wide) in its place, an oracle: an upper bound for research, never a result
     belief_input: str = "belief"
+    # "goal" only: the std (in the goal's units, metres) of Gaussian noise on the goal the
+    # policy reads, drawn once per meta-episode: an oracle that knows the goal only so well,
+    # which says how precise a belief must be to be worth something (0: the exact goal)
+    goal_noise: float = 0.0
     normalize_belief: bool = False  # the belief input through a running normaliser, as the state
     std_range: tuple[float, float] | None = None  # the action std clamped to [low, high]
 
@@ -36,6 +40,11 @@ class PolicyConfig:
         if self.belief_input not in BELIEF_INPUTS:
             raise ValueError(f"belief_input must be one of {BELIEF_INPUTS}, got "
                              f"{self.belief_input!r}")
+        if not self.goal_noise >= 0:
+            raise ValueError(f"goal_noise must be >= 0, got {self.goal_noise!r}")
+        if self.goal_noise and self.belief_input != "goal":
+            raise ValueError("goal_noise is the noise on an oracle's goal: it needs "
+                             f"belief_input 'goal', got {self.belief_input!r}")
         if self.std_range is not None:
             self.std_range = tuple(self.std_range)
             low, high = self.std_range

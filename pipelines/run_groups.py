@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipelines.rl import ORACLE, ORACLE_LABEL
+from pipelines.rl import ORACLE, oracle_label
 
 METRICS_FILE = "metrics.jsonl"
 CONFIG_FILE = "config.json"
@@ -182,7 +182,7 @@ def group_runs(records: Sequence[RunRecord]) -> list[RunGroup]:
         if labels.count(g.label) > 1:
             g.label = "+".join(r.name for r in g.runs)
         if g.runs[0].config.get("belief") == ORACLE:  # never mistaken for a result
-            g.label += f" [{ORACLE_LABEL}]"
+            g.label += f" [{oracle_label(g.runs[0].config.get('oracle_noise', 0.0))}]"
     return groups
 
 

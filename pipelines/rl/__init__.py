@@ -13,3 +13,11 @@
 # imports nothing)
 ORACLE = "oracle"
 ORACLE_LABEL = "oracle (goal given)"
+
+
+def oracle_label(goal_noise: float = 0.0) -> str:
+    """The oracle's label, with the std of the error it sees the goal through where it has one
+    (``--oracle-noise``): a ceiling for a belief of that precision, not for every belief."""
+    if not goal_noise:
+        return ORACLE_LABEL
+    return f"oracle (goal given, error std {goal_noise:g} m)"

@@ -327,8 +327,10 @@ def checkpoint_info(config: EvaluateConfig) -> dict:
         return {}
     checkpoint = last_checkpoint(config.run)
     info: dict = {"checkpoint": checkpoint.name}
-    if is_oracle(policy_meta(config.run)):
+    policy = policy_meta(config.run)
+    if is_oracle(policy):
         info["oracle"] = True  # the hidden goal in place of a belief: an upper bound
+        info["oracle_noise"] = policy.get("goal_noise", 0.0)
     if (checkpoint / TRAINER_STATE).is_file():
         state = torch.load(checkpoint / TRAINER_STATE, map_location="cpu", weights_only=True)
         info["trained_frames"] = int(state["frames"])

@@ -79,6 +79,7 @@ class FinetuneConfig:
     belief: str = "craft"  # craft, craft-sd, gru, varibad, none (plain PPO) or oracle
     belief_init: str | None = None  # run dir, checkpoint dir or hub model id
     belief_mode: str = "scratch"  # frozen, finetune (pretrained + online ELBO), scratch
+    oracle_noise: float = 0.0  # oracle only: std (metres) of its goal's error per meta-episode
     benchmark: str = "ML10"  # ML10, ML45, MT50 or one task (ML1); training split only
     variations: int = 50  # the first N variations of each training task
     benchmark_seed: int = 0  # decides the variations (as ``craft collect --seed`` does)
@@ -126,6 +127,11 @@ class FinetuneConfig:
         elif self.belief_mode == "scratch" and self.belief_init:
             raise ValueError("--belief-mode scratch starts from random weights; drop "
                              "--belief-init, or use --belief-mode finetune or frozen")
+        if not self.oracle_noise >= 0:
+            raise ValueError(f"--oracle-noise must be >= 0, got {self.oracle_noise}")
+        if self.oracle_noise and self.belief != ORACLE:
+            raise ValueError(f"--oracle-noise is the error of an oracle's goal: it needs "
+                             f"--belief {ORACLE}, got --belief {self.belief}")
         if self.model and (not self.has_belief_model or self.belief_init):
             raise ValueError("--model overrides apply to a belief built from scratch only")
         validate_benchmark(self.benchmark, "train")
@@ -179,9 +185,9 @@ class FinetuneConfig:
 # Settings a resumed run must share with the run it continues (frames may grow).
 RESUME_IDENTITY = ("belief", "belief_init", "belief_mode", "benchmark", "variations",
                    "benchmark_seed", "num_envs", "episodes_per_meta", "max_steps", "seed",
-                   "normalize_rewards", "ppo", "elbo", "model", "experience")
-# what runs from before the PPO presets trained with
-RESUME_BEFORE = {"ppo": {"preset": "craft", **PPO_PRESETS["craft"]}}
+                   "normalize_rewards", "ppo", "elbo", "model", "experience", "oracle_noise")
+# what runs from before the PPO presets (and the noisy oracle) trained with
+RESUME_BEFORE = {"ppo": {"preset": "craft", **PPO_PRESETS["craft"]}, "oracle_noise": 0.0}
 
 
 def config_from(options: Mapping, file: str | os.PathLike | None = None) -> FinetuneConfig:
@@ -217,14 +223,14 @@ def prepare_belief(config: FinetuneConfig, device: torch.device) -> BeliefModel 
     return belief.eval()
 
 
-def build_agent(belief: BeliefModel | None, ppo: PPOConfig | None = None, oracle: bool = False
-                ) -> ActorCritic:
+def build_agent(belief: BeliefModel | None, ppo: PPOConfig | None = None, oracle: bool = False,
+                oracle_noise: float = 0.0) -> ActorCritic:
     """The agent on the state and the belief's (mu, sigma), or (``oracle``) the hidden goal
-    through the same input; ``ppo``'s preset (default: the default one) decides its std clamp
-    and input normaliser."""
+    through the same input, seen with an error of std ``oracle_noise`` per meta-episode;
+    ``ppo``'s preset (default: the default one) decides its std clamp and input normaliser."""
     ppo = ppo or PPOConfig()
     if oracle:
-        extra = {"belief_dim": GOAL_DIM, "belief_input": "goal"}
+        extra = {"belief_dim": GOAL_DIM, "belief_input": "goal", "goal_noise": oracle_noise}
     else:
         extra = {"belief_dim": 0 if belief is None else belief.config.latent_dim}
     return ActorCritic(PolicyConfig(state_dim=STATE_DIM, action_dim=ACTION_DIM,
@@ -333,7 +339,8 @@ def finetune(config: FinetuneConfig) -> Path:
     silence_lerobot_logging()
     tasks = training_tasks(config)
     held_out = record_training(config, belief, tasks)
-    agent = build_agent(belief, config.ppo, oracle=config.belief == ORACLE).to(device)
+    agent = build_agent(belief, config.ppo, oracle=config.belief == ORACLE,
+                        oracle_noise=config.oracle_noise).to(device)
     learner = Learner(
         agent=agent, optimizer=torch.optim.Adam(agent.parameters(), lr=config.ppo.lr,
                                                 eps=config.ppo.adam_eps),
@@ -394,6 +401,7 @@ def _train(config: FinetuneConfig, run: Path, learner: Learner, venv: MetaVector
                        "finetune") as bar:
         for update in range(start + 1, config.updates + 1):
             tick = time.perf_counter()
+            actor.seed_goal_noise(config.seed, update)
             with torch_threads(1):
                 rollout = play(venv, actor, step_groups=config.step_groups)
             rollout_s = time.perf_counter() - tick

@@ -3,7 +3,7 @@ beside this evaluation's, the final-episode gains, and metaworld's own figures w
 
 from __future__ import annotations
 
-from pipelines.rl import ORACLE_LABEL
+from pipelines.rl import oracle_label
 from pipelines.rl.official import OfficialScale
 from pipelines.seen_tasks import UNKNOWN
 
@@ -46,8 +46,9 @@ def _subject(config: dict) -> str:
     if config["agent"] == "policy":
         run = f"`{config['run']}` ({config.get('checkpoint', 'checkpoints/last')})"
         if config.get("oracle"):
-            run += (f", **{ORACLE_LABEL}**: its policy reads the hidden goal in place of a "
-                    "belief, an upper bound for research, not a result")
+            run += (f", **{oracle_label(config.get('oracle_noise', 0.0))}**: its policy reads "
+                    "the hidden goal in place of a belief, an upper bound for research, not a "
+                    "result")
         return run
     return {"scripted": "scripted policies shown the hidden goal (upper bound)",
             "random": "uniform random actions (lower bound)"}[config["agent"]]
@@ -56,6 +57,9 @@ def _subject(config: dict) -> str:
 def _acting(config: dict) -> str:
     if config["agent"] != "policy":
         return ""
+    if config.get("oracle_noise"):
+        return ("; mean action, the goal given at every step with an error drawn once per "
+                "meta-episode")
     if config.get("oracle"):
         return "; mean action, the goal given at every step"
     return "; mean action, the belief carried over the meta-episode"

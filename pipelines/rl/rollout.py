@@ -144,7 +144,8 @@ class PolicyActor:
     with ``sample`` the actions a learner explores with (drawn from the policy), without its
     mean action; either way with their log-probs, values and the truncation's bootstrap value
     (they cost next to nothing beside the step). An oracle's agent (``belief_input`` "goal")
-    reads the hidden goal where the belief would go, and needs the goals ``play`` passes."""
+    reads the hidden goal where the belief would go, and needs the goals ``play`` passes; with
+    the policy's ``goal_noise`` it reads the goal plus an error drawn once per meta-episode."""
 
     def __init__(self, agent: ActorCritic, belief: BeliefModel | None, device: torch.device,
                  kv_dtype: torch.dtype | None = None, sample: bool = False) -> None:
@@ -153,17 +154,36 @@ class PolicyActor:
         self.oracle = agent.config.belief_input == "goal"
         if self.oracle and belief is not None:
             raise ValueError("an oracle's agent reads the goal, not a belief: pass no belief")
+        self.goal_noise = agent.config.goal_noise
+        self.seed_goal_noise(0)
+
+    def seed_goal_noise(self, *key: int) -> None:
+        """Where a noisy oracle's goal errors come from on meta-episodes played without
+        assigned seeds (training): ``key`` alone decides them, so a run that seeds each
+        update's by (seed, update) draws on --resume what it would have drawn uninterrupted.
+        Assigned meta-episodes draw theirs from their own seeds."""
+        self.noise_rng = np.random.default_rng([*key, 3])
 
     def begin(self, n: int, seeds: list[int] | None) -> None:
         if self.belief is not None:  # a new context per meta-episode
             self.tracker = BeliefTracker(self.belief, n, self.device, self.kv_dtype)
         self.policy = self.agent.rollout_policy()  # the agent as it is now
+        if self.goal_noise:  # one error per meta-episode, as a belief's would persist
+            if seeds is None:
+                error = self.noise_rng.normal(0.0, self.goal_noise, (n, GOAL_DIM))
+            else:
+                error = np.stack([np.random.default_rng([seed, 3]).normal(
+                    0.0, self.goal_noise, GOAL_DIM) for seed in seeds])
+            self.goal_error = error.astype(np.float32)
 
     def _belief(self, s: torch.Tensor, goals: np.ndarray | None) -> torch.Tensor | None:
         if self.oracle:
             if goals is None:
                 raise ValueError("an oracle acts on the hidden goal, and none is known here")
-            return torch.from_numpy(np.ascontiguousarray(goals, np.float32)).to(self.device)
+            seen = np.ascontiguousarray(goals, np.float32)
+            if self.goal_noise:
+                seen = seen + self.goal_error
+            return torch.from_numpy(seen).to(self.device)
         return None if self.belief is None else self.tracker.step(s)
 
     def act(self, states: np.ndarray, goals: np.ndarray | None) -> Decision:
