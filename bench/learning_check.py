@@ -14,7 +14,9 @@ policy can find it only through the rewards. For each task the script
    flags) on both with ``craft pretrain``'s goal recipe,
 3. trains every system of ``--systems`` for each of ``--ppo-seeds``, the same frames and
    environments for all, ``--jobs`` runs at a time (one core each): ``none`` (plain PPO on the
-   state), ``oracle`` (the hidden goal in place of a belief: the ceiling), ``craft-frozen`` and
+   state), ``oracle`` (the hidden goal in place of a belief: the ceiling), ``oracle-noise0.02``,
+   ``oracle-noise0.05`` and ``oracle-noise0.1`` (the goal seen through an error of that std in
+   metres, drawn once per meta-episode: the ceiling of a belief that precise), ``craft-frozen`` and
    ``gru-frozen`` (the pretrained beliefs, frozen), ``craft-finetune`` (pretrained, then its
    online ELBO) and ``craft-lr1e-4-frozen`` (CRAFT pretrained at the step size that
    docs/belief_recipe.md found better for it),
@@ -196,7 +198,11 @@ def bars(task: str, rows: dict[str, list[dict]]) -> list[str]:
 
 
 def prepare(task: str, out: Path, args, log: Path) -> dict[str, Path]:
-    """The task's collections and pretrained beliefs (each skipped once it exists)."""
+    """The task's collections and pretrained beliefs (each skipped once it exists; neither
+    where no system of ``--systems`` starts from a belief)."""
+    wanted = sorted({SYSTEMS[s][1] for s in args.systems} - {None})
+    if not wanted:
+        return {}
     shape = ["--episodes-per-meta", args.episodes_per_meta, "--max-steps", args.max_steps]
     scripted, random = out / "scripted", out / "random"
     collect = []
@@ -211,7 +217,6 @@ def prepare(task: str, out: Path, args, log: Path) -> dict[str, Path]:
                         "--workers", 1, "--seed", args.seed, "--quiet",
                         *(["--resume"] if random.exists() else [])])
     run_all(collect, args.jobs, log)
-    wanted = sorted({SYSTEMS[s][1] for s in args.systems} - {None})
     beliefs = {b: out / f"pretrain-{b}" for b in wanted}
     run_all([["pretrain", scripted, random, "--out", beliefs[b], "--belief", BELIEFS[b][0],
               "--steps", args.pretrain_steps, "--batch-size", 10, "--checkpoint-every", 100,
