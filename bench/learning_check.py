@@ -172,7 +172,8 @@ def bars(task: str, rows: dict[str, list[dict]]) -> list[str]:
         return (s_f[system] - s_f["none"]) / gap if abs(gap) > 1e-9 else float("nan")
 
     noisy = [f"- {task}: {system} (the goal seen with an error of std {ORACLE_NOISE[system]} m) "
-             f"S_f {s_f[system]:.3f}; gap closed {closed(system):+.2f}"
+             f"S_f {s_f[system]:.3f}; gap closed "
+             + (f"{closed(system):+.2f}" if "oracle" in s_f else "- (no oracle in this run)")
              for system in s_f if system in ORACLE_NOISE]
     if "craft-frozen" not in s_f:  # only the references and noisy oracles ran
         return noisy
