@@ -46,6 +46,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pipelines.rl import oracle_label
+
 REPO = Path(__file__).resolve().parents[1]
 # belief key -> (model type, extra `craft pretrain` flags); each is pretrained into
 # OUT/TASK/pretrain-KEY with the goal recipe and these flags
@@ -76,6 +78,7 @@ SYSTEMS = {
 # the noisy oracles: system -> the std of their goal's error
 ORACLE_NOISE = {s: float(flags[-1]) for s, (flags, _) in SYSTEMS.items()
                 if "--oracle-noise" in flags}
+ORACLES = {"oracle": 0.0, **ORACLE_NOISE}
 # evaluate's figures (report["test"]) in the table's order
 FIGURES = ("success", "return", "final_success", "final_return", "final_minus_mean_success",
            "final_minus_mean_return")
@@ -144,9 +147,7 @@ def table(rows: dict[str, list[dict]], systems: list[str]) -> list[str]:
             digits = 1 if "return" in figure else 3
             sign = "+" if figure.startswith("final_minus") else ""
             cells.append(f"{m:{sign}.{digits}f} ± {sd:.{digits}f}")
-        label = {"oracle": "oracle (goal given)"}.get(system, system)
-        if system in ORACLE_NOISE:
-            label += f" (goal given, error std {ORACLE_NOISE[system]} m)"
+        label = oracle_label(ORACLES[system]) if system in ORACLES else system
         lines.append(f"| {label} | {len(rows[system])} | " + " | ".join(cells)
                      + f" | {gap_closed(means, system)} |")
     return lines
@@ -171,8 +172,7 @@ def bars(task: str, rows: dict[str, list[dict]]) -> list[str]:
     def closed(system: str) -> float:
         return (s_f[system] - s_f["none"]) / gap if abs(gap) > 1e-9 else float("nan")
 
-    noisy = [f"- {task}: {system} (the goal seen with an error of std {ORACLE_NOISE[system]} m) "
-             f"S_f {s_f[system]:.3f}; gap closed "
+    noisy = [f"- {task}: {oracle_label(ORACLE_NOISE[system])} S_f {s_f[system]:.3f}; gap closed "
              + (f"{closed(system):+.2f}" if "oracle" in s_f else "- (no oracle in this run)")
              for system in s_f if system in ORACLE_NOISE]
     if "craft-frozen" not in s_f:  # only the references and noisy oracles ran

@@ -45,6 +45,8 @@ from craft_model.modeling_policy import ActorCritic
 # beliefs within about 2e-2 of float32's on a trained model (bench/belief_step.py and
 # bench/belief_kv_quant.py measure both)
 KV_DTYPES = ("bfloat16", "float32")
+# the numpy stream a noisy oracle's goal errors come from, beside a seed (RandomActor's is 1)
+GOAL_NOISE_STREAM = 3
 
 
 def kv_dtype(name: str) -> torch.dtype:
@@ -162,7 +164,7 @@ class PolicyActor:
         assigned seeds (training): ``key`` alone decides them, so a run that seeds each
         update's by (seed, update) draws on --resume what it would have drawn uninterrupted.
         Assigned meta-episodes draw theirs from their own seeds."""
-        self.noise_rng = np.random.default_rng([*key, 3])
+        self.noise_rng = np.random.default_rng([*key, GOAL_NOISE_STREAM])
 
     def begin(self, n: int, seeds: list[int] | None) -> None:
         if self.belief is not None:  # a new context per meta-episode
@@ -172,7 +174,7 @@ class PolicyActor:
             if seeds is None:
                 error = self.noise_rng.normal(0.0, self.goal_noise, (n, GOAL_DIM))
             else:
-                error = np.stack([np.random.default_rng([seed, 3]).normal(
+                error = np.stack([np.random.default_rng([seed, GOAL_NOISE_STREAM]).normal(
                     0.0, self.goal_noise, GOAL_DIM) for seed in seeds])
             self.goal_error = error.astype(np.float32)
 
