@@ -18,8 +18,10 @@ policy can find it only through the rewards. For each task the script
    ``oracle-noise0.05`` and ``oracle-noise0.1`` (the goal seen through an error of that std in
    metres, drawn once per meta-episode: the ceiling of a belief that precise), ``craft-frozen`` and
    ``gru-frozen`` (the pretrained beliefs, frozen), ``craft-finetune`` (pretrained, then its
-   online ELBO) and ``craft-lr1e-4-frozen`` (CRAFT pretrained at the step size that
-   docs/belief_recipe.md found better for it),
+   online ELBO), ``craft-lr1e-4-frozen`` (CRAFT pretrained at the step size that
+   docs/belief_recipe.md found better for it), and ``craft-goal-frozen`` and
+   ``gru-goal-frozen`` (pretrained with ``--goal-weight``: also decoding the training
+   variations' hidden goal, then frozen),
 4. scores every run with ``craft evaluate --split test``: the ML1 test variations, goals never
    trained on, mean action, one meta-episode of n_H episodes per variation,
 5. prints, and writes to ``OUT/learning_check.md`` (and ``--doc``), per task and system the
@@ -57,10 +59,16 @@ BELIEFS = {
     "gru": ("gru", []),
     # a smaller step size, which docs/belief_recipe.md measured to carry more of the goal
     "craft-lr1e-4": ("craft", ["--lr", "1e-4"]),
+    # goal supervision: the belief also decodes the training variations' hidden goal
+    # (privileged, pretraining only), weighted as the reward term; CRAFT at its default 1e-4
+    "craft-goal": ("craft", ["--goal-weight", "10"]),
+    "gru-goal": ("gru", ["--goal-weight", "10"]),
 }
 # what the bars say of a belief system beside craft-frozen
 BELIEF_NOTES = {"gru-frozen": "the same recipe", "craft-finetune": "then its online ELBO",
-                "craft-lr1e-4-frozen": "pretrained at --lr 1e-4"}
+                "craft-lr1e-4-frozen": "pretrained at --lr 1e-4",
+                "craft-goal-frozen": "pretrained with --goal-weight 10",
+                "gru-goal-frozen": "pretrained with --goal-weight 10"}
 # system -> (`craft finetune` flags, the belief key it starts from or None)
 SYSTEMS = {
     "none": (["--belief", "none"], None),
@@ -74,6 +82,8 @@ SYSTEMS = {
     "craft-finetune": (["--belief", "craft", "--belief-mode", "finetune"], "craft"),
     "gru-frozen": (["--belief", "gru", "--belief-mode", "frozen"], "gru"),
     "craft-lr1e-4-frozen": (["--belief", "craft", "--belief-mode", "frozen"], "craft-lr1e-4"),
+    "craft-goal-frozen": (["--belief", "craft", "--belief-mode", "frozen"], "craft-goal"),
+    "gru-goal-frozen": (["--belief", "gru", "--belief-mode", "frozen"], "gru-goal"),
 }
 # the noisy oracles: system -> the std of their goal's error
 ORACLE_NOISE = {s: float(flags[-1]) for s, (flags, _) in SYSTEMS.items()
@@ -175,26 +185,30 @@ def bars(task: str, rows: dict[str, list[dict]]) -> list[str]:
     noisy = [f"- {task}: {oracle_label(ORACLE_NOISE[system])} S_f {s_f[system]:.3f}; gap closed "
              + (f"{closed(system):+.2f}" if "oracle" in s_f else "- (no oracle in this run)")
              for system in s_f if system in ORACLE_NOISE]
-    if "craft-frozen" not in s_f:  # only the references and noisy oracles ran
-        return noisy
-    lines = [f"- {task}: craft-frozen S_f - none S_f = {s_f['craft-frozen'] - s_f['none']:+.3f} "
-             "(bar >= +0.15 on reach-v3)"]
-    if "oracle" in s_f:
-        lines.append(f"- {task}: oracle S_f - none S_f = {gap:+.3f}; gap closed by craft-frozen "
-                     f"{closed('craft-frozen'):+.2f} (bar >= 0.5 on reach-v3)")
-    craft_gain = [r["final_minus_mean_return"] for r in rows["craft-frozen"]]
-    none_gain = [r["final_minus_mean_return"] for r in rows["none"]]
-    above = all(c > n for c, n in zip(craft_gain, none_gain, strict=True))
-    lines.append(f"- {task}: craft-frozen R_f - mean R per seed "
-                 f"{', '.join(f'{g:+.1f}' for g in craft_gain)} (none: "
-                 f"{', '.join(f'{g:+.1f}' for g in none_gain)}); > 0 on every seed: "
-                 f"{all(g > 0 for g in craft_gain)}, above none's on every seed: {above}")
+    lines = []
+    if "craft-frozen" in s_f:
+        lines.append(f"- {task}: craft-frozen S_f - none S_f = "
+                     f"{s_f['craft-frozen'] - s_f['none']:+.3f} (bar >= +0.15 on reach-v3)")
+        if "oracle" in s_f:
+            lines.append(f"- {task}: oracle S_f - none S_f = {gap:+.3f}; gap closed by "
+                         f"craft-frozen {closed('craft-frozen'):+.2f} (bar >= 0.5 on reach-v3)")
+        craft_gain = [r["final_minus_mean_return"] for r in rows["craft-frozen"]]
+        none_gain = [r["final_minus_mean_return"] for r in rows["none"]]
+        above = all(c > n for c, n in zip(craft_gain, none_gain, strict=True))
+        lines.append(f"- {task}: craft-frozen R_f - mean R per seed "
+                     f"{', '.join(f'{g:+.1f}' for g in craft_gain)} (none: "
+                     f"{', '.join(f'{g:+.1f}' for g in none_gain)}); > 0 on every seed: "
+                     f"{all(g > 0 for g in craft_gain)}, above none's on every seed: {above}")
     lines += noisy
     for system in [s for s in rows if rows[s] and s in BELIEF_NOTES]:
         gains = ", ".join(f"{r['final_minus_mean_return']:+.1f}" for r in rows[system])
-        lines.append(f"- {task}: {system} S_f {s_f[system]:.3f} against craft-frozen "
-                     f"{s_f['craft-frozen']:.3f} (same data and PPO; {BELIEF_NOTES[system]}); "
-                     f"gap closed {closed(system):+.2f}; R_f - mean R per seed {gains}")
+        against = (f" against craft-frozen {s_f['craft-frozen']:.3f} (same data and PPO; "
+                   f"{BELIEF_NOTES[system]})" if "craft-frozen" in s_f
+                   else f" ({BELIEF_NOTES[system]})")
+        lines.append(f"- {task}: {system} S_f {s_f[system]:.3f}{against}; S_f - none S_f "
+                     f"{s_f[system] - s_f['none']:+.3f}; gap closed "
+                     + (f"{closed(system):+.2f}" if "oracle" in s_f else "-")
+                     + f"; R_f - mean R per seed {gains}")
     return lines
 
 

@@ -208,6 +208,10 @@ def pretrain(
     relabel: Annotated[bool, typer.Option(
         help="Also train on each meta-episode's relabelled rewards (datasets of craft collect "
              "--relabel K): 1 + K contexts from the same states.")] = False,
+    goal_weight: Annotated[float, typer.Option(
+        help="Also decode each context's hidden goal (observation.goal, privileged, in every "
+             "dataset) from the belief, with this weight (0: unsupervised, the paper). Only "
+             "pretraining reads goals.")] = 0.0,
     lr: Annotated[float | None, typer.Option(
         help="Adam learning rate (default: 1e-4 for craft under --recipe goal, else 1e-3, the "
              "paper's).")] = None,
@@ -250,6 +254,7 @@ def pretrain(
         recipe=recipe, log_every=log_every, checkpoint_every=checkpoint_every,
         model=parse_overrides(model or []))
     values["relabel"] = relabel
+    values["goal_weight"] = goal_weight
     values["wandb"] = wandb
     given = given_options(ctx, config, values)
     file_config = config

@@ -55,7 +55,9 @@ class ContextData:
     context_tasks: list[str]  # (C,) task name of each context
     context_groups: np.ndarray  # (C,) int64: contexts of one task variation share a group
     actions: np.ndarray | None = None  # (N, A) float32 where the datasets have them
-    goals: np.ndarray | None = None  # (N, 3): privileged, for probes only
+    # (N, 3): privileged, for probes and for a belief's goal supervision (beta_goal > 0);
+    # NaN in frames of a dataset without the column
+    goals: np.ndarray | None = None
     sources: list[str] = field(default_factory=list)
     # with_relabels: K relabelled views of every context (see the module docstring)
     relabel_rewards: np.ndarray | None = None  # (N, K) float32, r_{t+1} under view k+1's goal
@@ -139,10 +141,18 @@ class Normalization:
     state_std: np.ndarray
     reward_mean: float
     reward_std: float
+    # of the goals, where every frame of ``contexts`` has one (None otherwise)
+    goal_mean: np.ndarray | None = None
+    goal_std: np.ndarray | None = None
 
     @classmethod
     def of(cls, data: ContextData, contexts: np.ndarray) -> Normalization:
         frames = data.frame_indices(contexts)
+        goal_mean = goal_std = None
+        if data.goals is not None and np.isfinite(data.goals[frames]).all():
+            goals = data.goals[frames].astype(np.float64)
+            goal_mean, goal_std = goals.mean(0).astype(np.float32), goals.std(0)
+            goal_std = np.where(goal_std < 1e-6, 1.0, goal_std).astype(np.float32)
         states = data.states[frames].astype(np.float64)
         rewards = data.next_rewards[frames].astype(np.float64)
         # constant dims (the zeroed goal) keep std 1: normalising them must not divide by zero
@@ -150,7 +160,7 @@ class Normalization:
         std[std < 1e-6] = 1.0
         reward_std = float(rewards.std()) if rewards.std() > 1e-6 else 1.0
         return cls(states.mean(0).astype(np.float32), std.astype(np.float32),
-                   float(rewards.mean()), reward_std)
+                   float(rewards.mean()), reward_std, goal_mean, goal_std)
 
 
 @dataclass
@@ -163,6 +173,7 @@ class Batch:
     target_mask: np.ndarray  # (B, T) bool: frame t -> t+1 is a transition inside the window
     valid: np.ndarray  # (B, T) bool: real frame, not padding
     actions: np.ndarray | None = None  # (B, T, A)
+    goals: np.ndarray | None = None  # (B, T, 3) privileged: the goal of the rewards' task
 
 
 def _check_finite(name: str, values: np.ndarray, episode_index: np.ndarray, source: str) -> None:
@@ -356,13 +367,17 @@ def sample_windows(data: ContextData, contexts: np.ndarray, batch_size: int, con
     last_in_window = t[None, :] == (take - 1)[:, None]
     target_mask = valid & ~data.episode_last[index] & ~last_in_window
     rewards = data.next_rewards[index]
+    goals = None if data.goals is None else data.goals[index]
     if views is not None:
         view = views[pick]
         rows = np.flatnonzero(view > 0)
         if len(rows):
             rewards[rows] = data.relabel_rewards[index[rows], (view[rows] - 1)[:, None]]
+            if goals is not None:  # a relabelled view's task is its goal's
+                goals[rows] = (np.nan if data.relabel_goals is None else
+                               data.relabel_goals[index[rows], (view[rows] - 1)[:, None]])
     return Batch(
         states=data.states[index], next_rewards=np.where(valid, rewards, 0.0),
         resets=resets, target_mask=target_mask, valid=valid,
-        actions=None if data.actions is None else data.actions[index],
+        actions=None if data.actions is None else data.actions[index], goals=goals,
     )

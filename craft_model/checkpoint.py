@@ -95,7 +95,8 @@ def _make_config(model_type: str, fields: dict) -> BeliefConfig:
 def build_belief(model: str | BeliefConfig, state_dim: int | None = None,
                  action_dim: int | None = None, *, state_mean: StatLike | None = None,
                  state_std: StatLike | None = None, reward_mean: StatLike | None = None,
-                 reward_std: StatLike | None = None, **overrides) -> BeliefModel:
+                 reward_std: StatLike | None = None, goal_mean: StatLike | None = None,
+                 goal_std: StatLike | None = None, **overrides) -> BeliefModel:
     """A fresh belief model by CLI name ("craft", "craft-sd", "gru", "varibad") or config.
 
     `overrides` are config fields; normalisation statistics (raw data scale, see
@@ -115,7 +116,7 @@ def build_belief(model: str | BeliefConfig, state_dim: int | None = None,
     else:
         config = _make_config(model, fields)
     belief = _model_class(config)(config)
-    belief.set_normalization(state_mean, state_std, reward_mean, reward_std)
+    belief.set_normalization(state_mean, state_std, reward_mean, reward_std, goal_mean, goal_std)
     return belief
 
 

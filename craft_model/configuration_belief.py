@@ -50,6 +50,13 @@ class BeliefConfig:
     beta_reward: float = 10.0
     beta_state: float = 200.0
     beta_kl: float = 0.1
+    # privileged task supervision (Humplik et al. 2019, "Meta reinforcement learning as task
+    # inference"): with beta_goal > 0 every output also decodes the hidden goal of its context,
+    # normalised, from its belief through `goal_decoder_layers` (empty: linear). Training data
+    # must carry the goal (goal_dim of it); nothing at inference reads it. 0: the paper's ELBO.
+    beta_goal: float = 0.0
+    goal_dim: int = 0
+    goal_decoder_layers: tuple[int, ...] = ()
     max_context_len: int = 10_000
     dropout: float = 0.0
 
@@ -57,6 +64,7 @@ class BeliefConfig:
         # JSON gives lists; keep tuples so configs compare and hash the same after a round trip.
         self.reward_decoder_layers = tuple(self.reward_decoder_layers)
         self.state_decoder_layers = tuple(self.state_decoder_layers)
+        self.goal_decoder_layers = tuple(self.goal_decoder_layers)
         require_positive("state_dim", self.state_dim)
         if isinstance(self.action_dim, bool) or not isinstance(self.action_dim, int):
             raise ValueError(f"action_dim must be an int >= 0, got {self.action_dim!r}")
@@ -75,10 +83,17 @@ class BeliefConfig:
         if self.reward_targets not in REWARD_TARGETS:
             raise ValueError(f"reward_targets must be one of {REWARD_TARGETS}, got "
                              f"{self.reward_targets!r}")
-        for name in ("beta_reward", "beta_state", "beta_kl"):
+        for name in ("beta_reward", "beta_state", "beta_kl", "beta_goal"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or value < 0:
                 raise ValueError(f"{name} must be a number >= 0, got {value!r}")
+        if isinstance(self.goal_dim, bool) or not isinstance(self.goal_dim, int) \
+                or self.goal_dim < 0:
+            raise ValueError(f"goal_dim must be an int >= 0, got {self.goal_dim!r}")
+        if self.beta_goal > 0 and self.goal_dim == 0:
+            raise ValueError("beta_goal > 0 decodes the goal: goal_dim must be > 0 (the size "
+                             "of the goal the training data carries)")
+        require_layers("goal_decoder_layers", self.goal_decoder_layers)
         require_positive("max_context_len", self.max_context_len)
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout!r}")

@@ -41,7 +41,7 @@ from torch import Tensor, nn
 from craft_model.configuration_belief import BeliefConfig
 
 ELBO_KEYS = ("states", "next_rewards", "resets", "valid", "target_mask", "actions",
-             "arrival_rewards")
+             "arrival_rewards", "goals")
 # A statistic as a tensor, a numpy array, a list of floats or a float.
 StatLike = Tensor | Sequence[float] | float
 # Below this a state dimension counts as constant (e.g. MetaWorld's zeroed goal) and is only
@@ -156,6 +156,13 @@ class BeliefModel(nn.Module):
         self.register_buffer("reward_std", torch.ones(()))
         self.reward_decoder = self.reward_decoder_class(config)
         self.state_decoder = self.state_decoder_class(config) if config.decode_state else None
+        self.goal_decoder = None
+        if config.beta_goal > 0:
+            # decodes (goal - goal_mean) / goal_std; the statistics are the training data's
+            self.register_buffer("goal_mean", torch.zeros(config.goal_dim))
+            self.register_buffer("goal_std", torch.ones(config.goal_dim))
+            self.goal_decoder = mlp(config.latent_dim, config.goal_decoder_layers,
+                                    config.goal_dim)
 
     @property
     def needs_actions(self) -> bool:
@@ -173,20 +180,28 @@ class BeliefModel(nn.Module):
     def set_normalization(self, state_mean: StatLike | None = None,
                           state_std: StatLike | None = None,
                           reward_mean: StatLike | None = None,
-                          reward_std: StatLike | None = None) -> None:
-        """Set the statistics that map raw states and rewards to the model's inputs.
+                          reward_std: StatLike | None = None,
+                          goal_mean: StatLike | None = None,
+                          goal_std: StatLike | None = None) -> None:
+        """Set the statistics that map raw states and rewards to the model's inputs (and raw
+        goals to its goal decoder's targets).
 
         Array-likes (tensors, numpy arrays, lists); any left None keeps its value. State
-        stats are (S,), reward stats scalars. Standard deviations below 1e-6 (constant
-        dimensions such as MetaWorld's zeroed goal) are replaced by 1.
+        stats are (S,), reward stats scalars, goal stats (goal_dim,) and only for a model with
+        a goal decoder. Standard deviations below 1e-6 (constant dimensions such as MetaWorld's
+        zeroed goal) are replaced by 1.
         """
-        S = self.config.state_dim
+        S, G = self.config.state_dim, self.config.goal_dim
         for name, value, shape in (("state_mean", state_mean, (S,)),
                                    ("state_std", state_std, (S,)),
                                    ("reward_mean", reward_mean, ()),
-                                   ("reward_std", reward_std, ())):
+                                   ("reward_std", reward_std, ()),
+                                   ("goal_mean", goal_mean, (G,)),
+                                   ("goal_std", goal_std, (G,))):
             if value is None:
                 continue
+            if name.startswith("goal") and self.goal_decoder is None:
+                raise ValueError(f"{name} is for a model that decodes the goal (beta_goal > 0)")
             buf = getattr(self, name)
             t = torch.as_tensor(value, dtype=torch.float64).reshape(-1 if shape else ())
             if tuple(t.shape) != shape:
@@ -396,6 +411,14 @@ class BeliefModel(nn.Module):
             out["arrival_rewards"] = arrival_rewards(out["next_rewards"], resets)
         if self.needs_actions:
             out["actions"] = self._check_actions(out["actions"], (B, T))
+        if self.goal_decoder is not None:
+            goals = out["goals"]
+            if goals is None:
+                raise ValueError("elbo batch needs 'goals' (B, T, goal_dim): this model decodes "
+                                 "the goal (beta_goal > 0)")
+            if tuple(goals.shape) != (B, T, self.config.goal_dim):
+                raise ValueError(f"goals must be (B, T, goal_dim) = "
+                                 f"{(B, T, self.config.goal_dim)}, got {tuple(goals.shape)}")
         return out
 
     def elbo(self, batch: Mapping[str, Tensor]) -> dict[str, Tensor]:
@@ -410,6 +433,8 @@ class BeliefModel(nn.Module):
                                        (t -> t+1) is a transition (default: resets[t+1])
           actions       (B,T,A) float  a_t; needed by varibad and by a state decoder
           arrival_rewards (B,T) float  optional override of arrival_rewards(next_rewards, resets)
+          goals         (B,T,G) float  the context's hidden goal (privileged); needed where
+                                       beta_goal > 0, NaN where unknown; ignored otherwise
         Unknown keys raise. Output t >= 1 (a valid frame) is sampled b_t ~ N(mu, std) and
         decodes transition t-1 -> t where valid[t-1], valid[t], target_mask[t-1] and not
         resets[t]; with decode="all" also `decode_samples` random such transitions of its row.
@@ -417,7 +442,9 @@ class BeliefModel(nn.Module):
         Returns loss = beta_reward * reward_mse + beta_state * state_mse + beta_kl * kl, with
         MSEs on normalised targets (raw rewards with ``reward_targets="raw"``; state MSE
         averaged over dimensions) and kl = KL(q_t || N(0,I)) (``kl_to="previous"``:
-        KL(q_t || q_{t-1})) summed over latent dims, all averaged over their valid terms.
+        KL(q_t || q_{t-1})) summed over latent dims, all averaged over their valid terms;
+        with beta_goal > 0 also + beta_goal * goal_mse, the normalised goal decoded from every
+        output's sampled belief (averaged over outputs and goal dimensions).
         """
         cfg = self.config
         b = self._read_batch(batch)
@@ -474,5 +501,12 @@ class BeliefModel(nn.Module):
         else:
             kl = 0.5 * (mu.pow(2) + std.pow(2) - 1.0 - logvar).sum(-1)  # (B, T-1)
         out["kl"] = (kl * belief_ok).sum() / belief_ok.sum().clamp(min=1)
-        out["loss"] = loss + cfg.beta_kl * out["kl"]
+        loss = loss + cfg.beta_kl * out["kl"]
+        if self.goal_decoder is not None:
+            goal = (b["goals"][:, 1:].to(s.dtype) - self.goal_mean) / self.goal_std  # (B,T-1,G)
+            known = belief_ok & torch.isfinite(goal).all(-1)  # (B, T-1)
+            goal_err = ((self.goal_decoder(belief) - goal.nan_to_num()) ** 2).mean(-1)
+            out["goal_mse"] = (goal_err * known).sum() / known.sum().clamp(min=1)
+            loss = loss + cfg.beta_goal * out["goal_mse"]
+        out["loss"] = loss
         return out

@@ -31,8 +31,8 @@ from craft_data.contexts import (
     load_contexts,
     sample_windows,
 )
-from craft_data.features import OBS_STATE, REWARD
-from craft_data.frames import read_tasks
+from craft_data.features import OBS_GOAL, OBS_STATE, REWARD
+from craft_data.frames import read_info, read_tasks
 from craft_data.hub import resolve_dataset
 from craft_model import (
     MODEL_TYPES,
@@ -63,10 +63,10 @@ from pipelines.training import TRAINER_STATE, elbo_step, resolve_device, to_tens
 # Settings a resumed run must share with the run it continues (steps may grow).
 RESUME_IDENTITY = ("datasets", "belief", "batch_size", "context_len", "lr", "val_fraction",
                    "seed", "state_key", "reward_key", "decode", "model", "recipe", "relabel",
-                   "lr_warmup")
+                   "lr_warmup", "goal_weight")
 # what runs from before a setting existed trained with: the paper's ELBO, no relabels, a
-# constant step size
-RESUME_BEFORE = {"recipe": "paper", "relabel": False, "lr_warmup": 0}
+# constant step size, no goal supervision
+RESUME_BEFORE = {"recipe": "paper", "relabel": False, "lr_warmup": 0, "goal_weight": 0.0}
 # Named objectives, as belief config overrides applied before --decode and --model. "paper" is
 # the paper's ELBO (each model's own defaults); "goal" is the measured recipe whose latent holds
 # the hidden goal on held-out variations (docs/belief_recipe.md has the sweep behind it).
@@ -116,6 +116,10 @@ class PretrainConfig:
     model: dict = field(default_factory=dict)  # belief config overrides, e.g. {"d_model": 128}
     wandb: bool = False  # also log the TensorBoard curves to Weights & Biases
     recipe: str = "goal"  # a key of RECIPES: "goal" (the measured recipe) or "paper"
+    # > 0: also decode each context's hidden goal (observation.goal, privileged, in every
+    # dataset) from the belief, with this weight beside the reward term's beta_reward (the
+    # belief's beta_goal); nothing at finetune or evaluate time reads a goal. 0: unsupervised
+    goal_weight: float = 0.0
     show_progress: bool = True
 
     def __post_init__(self) -> None:
@@ -134,6 +138,10 @@ class PretrainConfig:
             self.lr = default_lr(self.recipe, self.belief)
         if not self.lr > 0:
             raise ValueError(f"--lr must be positive, got {self.lr}")
+        if not self.goal_weight >= 0:
+            raise ValueError(f"--goal-weight must be >= 0, got {self.goal_weight}")
+        if self.goal_weight > 0 and "beta_goal" in self.model:
+            raise ValueError("give the goal's weight once: --goal-weight or --model beta_goal=")
         if self.lr_warmup < 0:
             raise ValueError(f"--lr-warmup must be >= 0 updates, got {self.lr_warmup}")
         if not 0 <= self.val_fraction < 1:
@@ -202,16 +210,30 @@ def training_record(datasets: list[str]) -> dict:
 def model_overrides(config: PretrainConfig) -> dict:
     """The belief config fields this run sets: its recipe's, then ``--decode``, then
     ``--model``."""
+    goal = {"beta_goal": config.goal_weight} if config.goal_weight else {}
     return {**RECIPES[config.recipe],
-            **({} if config.decode is None else {"decode": config.decode}), **config.model}
+            **({} if config.decode is None else {"decode": config.decode}), **goal,
+            **config.model}
 
 
 def build_model(config: PretrainConfig, prepared: PretrainData) -> BeliefModel:
     data, norm = prepared.data, prepared.norm
+    overrides = model_overrides(config)
+    goal_stats = {}
+    if overrides.get("beta_goal", 0) > 0:
+        if norm.goal_mean is None:
+            missing = [d for d in config.datasets
+                       if OBS_GOAL not in read_info(resolve_dataset(d))["features"]]
+            raise ValueError(
+                "--goal-weight decodes the hidden goal, which every training frame must carry: "
+                + (f"{', '.join(missing)} has no {OBS_GOAL!r} column" if missing else
+                   f"some training frames have no finite {OBS_GOAL!r}"))
+        goal_stats = {"goal_mean": norm.goal_mean, "goal_std": norm.goal_std}
+        overrides.setdefault("goal_dim", len(norm.goal_mean))
     belief = build_belief(config.belief, state_dim=data.state_dim,
                           action_dim=data.action_dim or 0, state_mean=norm.state_mean,
                           state_std=norm.state_std, reward_mean=norm.reward_mean,
-                          reward_std=norm.reward_std, **model_overrides(config))
+                          reward_std=norm.reward_std, **goal_stats, **overrides)
     limit = belief.config.max_context_len
     if prepared.context_len > limit:
         raise ValueError(f"contexts of {prepared.context_len} tokens are longer than the "

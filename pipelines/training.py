@@ -43,6 +43,8 @@ def to_tensors(batch: Batch, device: torch.device) -> dict[str, torch.Tensor]:
     }
     if batch.actions is not None:
         tensors["actions"] = torch.from_numpy(batch.actions)
+    if batch.goals is not None:
+        tensors["goals"] = torch.from_numpy(batch.goals)
     return {k: v.to(device, non_blocking=True) for k, v in tensors.items()}
 
 

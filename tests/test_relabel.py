@@ -166,6 +166,10 @@ def test_views_share_the_states_and_take_the_relabelled_rewards(relabelled):
         expected = data.next_rewards if view == 0 else data.relabel_rewards[:, view - 1]
         np.testing.assert_array_equal(batch.states[0], data.states[frames])
         np.testing.assert_array_equal(batch.next_rewards[0], expected[frames])
+        # and that view's goal: a goal-supervised belief decodes the task of the rewards
+        goal = data.goals if view == 0 else data.relabel_goals[:, view - 1]
+        np.testing.assert_array_equal(batch.goals[0], goal[frames])
+        assert view == 0 or not np.allclose(batch.goals[0], data.goals[frames])
     # views all 0: the windows of sampling without views, draw for draw
     a = sample_windows(data, np.arange(3), 5, 30, np.random.default_rng(1))
     b = sample_windows(data, np.arange(3), 5, 30, np.random.default_rng(1),

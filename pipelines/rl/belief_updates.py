@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from craft_data.benchmarks import ACTION_DIM, STATE_DIM
+from craft_data.benchmarks import ACTION_DIM, GOAL_DIM, STATE_DIM
 from craft_data.contexts import ContextData, sample_windows
 from craft_model import BeliefModel
 from pipelines.rl.rollout import Rollout
@@ -41,7 +41,9 @@ class MetaEpisodeBuffer:
     """
 
     def __init__(self, capacity: int, frames: int, with_actions: bool,
-                 episode_len: int) -> None:
+                 episode_len: int, with_goals: bool = False) -> None:
+        """``with_goals``: also keep each frame's hidden goal, for a belief that decodes it
+        (beta_goal > 0: meta-training knows its tasks' goals, as pretraining did)."""
         self.capacity, self.frames, self.filled, self.next = capacity, frames, 0, 0
         resets = np.zeros(capacity * frames, bool)
         resets[::episode_len] = True
@@ -53,16 +55,20 @@ class MetaEpisodeBuffer:
             context_lengths=np.full(capacity, frames, np.int64),
             context_tasks=[""] * capacity, context_groups=np.arange(capacity),
             actions=np.zeros((capacity * frames, ACTION_DIM), np.float32) if with_actions
-            else None)
+            else None,
+            goals=np.zeros((capacity * frames, GOAL_DIM), np.float32) if with_goals else None)
 
     def add(self, states: np.ndarray, next_rewards: np.ndarray, actions: np.ndarray | None,
-            task: str) -> None:
-        """One meta-episode: states (T, S), next_rewards (T,), actions (T, A) as executed."""
+            task: str, goals: np.ndarray | None = None) -> None:
+        """One meta-episode: states (T, S), next_rewards (T,), actions (T, A) as executed,
+        goals (T, 3) where the buffer keeps them."""
         frames = slice(self.next * self.frames, (self.next + 1) * self.frames)
         self.data.states[frames] = states
         self.data.next_rewards[frames] = next_rewards
         if self.data.actions is not None:
             self.data.actions[frames] = actions
+        if self.data.goals is not None:
+            self.data.goals[frames] = goals
         self.data.context_tasks[self.next] = task
         self.next = (self.next + 1) % self.capacity
         self.filled = min(self.filled + 1, self.capacity)
@@ -70,7 +76,7 @@ class MetaEpisodeBuffer:
     def add_rollout(self, rollout: Rollout) -> None:
         for k in range(rollout.rewards.shape[1]):
             self.add(rollout.states[:, k], rollout.rewards[:, k], rollout.executed[:, k],
-                     rollout.tasks[k])
+                     rollout.tasks[k], rollout.goals[:, k])
 
     def sample(self, batch_size: int, context_len: int, rng: np.random.Generator):
         return sample_windows(self.data, np.arange(self.filled), batch_size, context_len, rng)

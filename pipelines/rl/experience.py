@@ -91,10 +91,11 @@ def rebuild_buffer(buffer: MetaEpisodeBuffer, run: Path, meta_episodes: int,
     """On resume: the buffer is the experience dataset's last ``capacity`` meta-episodes."""
     if meta_episodes == 0:
         return
-    data = load_contexts([run / EXPERIENCE], with_actions=with_actions)
+    with_goals = buffer.data.goals is not None
+    data = load_contexts([run / EXPERIENCE], with_actions=with_actions, with_goals=with_goals)
     first = max(0, data.num_contexts - buffer.capacity)
     for c in range(first, data.num_contexts):
         frames = slice(data.context_starts[c], data.context_starts[c] + data.context_lengths[c])
         buffer.add(data.states[frames], data.next_rewards[frames],
                    None if data.actions is None else data.actions[frames],
-                   data.context_tasks[c])
+                   data.context_tasks[c], data.goals[frames] if with_goals else None)

@@ -353,7 +353,9 @@ def finetune(config: FinetuneConfig) -> Path:
     with_actions = belief is not None and belief.needs_actions
     buffer = MetaEpisodeBuffer(config.elbo.buffer_size,
                                config.episodes_per_meta * config.max_steps, with_actions,
-                               config.max_steps) if config.learns_belief else None
+                               config.max_steps,
+                               with_goals=belief is not None and belief.goal_decoder is not None
+                               ) if config.learns_belief else None
 
     venv = make_vector_env(tasks, num_envs=config.num_envs, workers=config.env_workers,
                            episodes_per_meta=config.episodes_per_meta,
