@@ -69,6 +69,10 @@ SETTINGS: dict[str, tuple[str, list[str]]] = {
     "gru-recipe-lr3e-4": ("gru", ["--lr", "3e-4"]),
     "gru-recipe-lr1e-4": ("gru", ["--lr", "1e-4"]),
     "gru-recipe-lr3e-3": ("gru", ["--lr", "3e-3"]),
+    # privileged goal supervision (--goal-weight): the belief also decodes the training
+    # variations' hidden goal, weighted as the reward term
+    "recipe-goal10": ("craft", ["--goal-weight", "10"]),
+    "gru-recipe-goal10": ("gru", ["--goal-weight", "10"]),
     "varibad": ("varibad", ["--recipe", "paper"]),
     "varibad-recipe": ("varibad", []),
 }

@@ -209,7 +209,7 @@ def training_record(datasets: list[str]) -> dict:
 
 def model_overrides(config: PretrainConfig) -> dict:
     """The belief config fields this run sets: its recipe's, then ``--decode``, then
-    ``--model``."""
+    ``--goal-weight``'s ``beta_goal``, then ``--model``."""
     goal = {"beta_goal": config.goal_weight} if config.goal_weight else {}
     return {**RECIPES[config.recipe],
             **({} if config.decode is None else {"decode": config.decode}), **goal,

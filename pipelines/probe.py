@@ -31,6 +31,12 @@ contexts longer than p:
   output p has seen r_p), no fit, over the contexts that have both. Rewards are smooth, so
   this copy is a strong predictor: ``reward_r2`` is evidence of task inference only where it
   beats it;
+- ``goal_r2_decoded`` and ``goal_error_decoded``, for a belief pretrained with goal supervision
+  (``craft pretrain --goal-weight``, a goal decoder): R^2 of the goal its own decoder reads
+  from mu_p, and that goal's root-mean-square error per coordinate in the goal's units
+  (metres in MetaWorld). No fitting is involved, as for ``reward_r2``: the decoder was trained
+  on the pretraining variations, and on held-out ones this is the belief's goal estimate as a
+  policy could read it. None for a model without a goal decoder;
 - ``active_dims``: the latent dimensions whose KL(N(mu_p, std_p) || N(0, 1)), averaged over
   the probed contexts, exceeds 0.05 nats: the dimensions that carry anything.
 
@@ -72,8 +78,10 @@ BATCH_FRAMES = 8_192  # frames per inference batch: bounds memory whatever the c
 ACTIVE_KL = 0.05  # nats: a latent dimension with less mean KL to N(0, 1) carries nothing
 GOAL_METRICS = ("goal_r2", "goal_r2_state", "goal_r2_joint", "goal_gain",
                 "goal_r2_mean", "goal_r2_state_mean", "goal_r2_joint_mean", "goal_gain_mean")
+DECODED_GOAL_METRICS = ("goal_r2_decoded", "goal_error_decoded")
 REWARD_METRICS = ("reward_r2", "reward_r2_copy")
-METRICS = ("accuracy", "accuracy_mean", *GOAL_METRICS, *REWARD_METRICS, "active_dims")
+METRICS = ("accuracy", "accuracy_mean", *GOAL_METRICS, *DECODED_GOAL_METRICS, *REWARD_METRICS,
+           "active_dims")
 TASK_METRICS = tuple(m for m in METRICS if not m.startswith("accuracy"))
 
 
@@ -91,6 +99,7 @@ class Readout:
     reward_pred: np.ndarray  # (C, P) decoded r_p, as the decoder is trained (normalised or raw)
     reward_target: np.ndarray  # (C, P) r_p, on the same scale
     reward_copy: np.ndarray  # (C, P) the last arrival reward output p has seen, same scale
+    goal_pred: np.ndarray | None = None  # (C, P, G) raw goal decoded from mu_p (goal decoder)
 
 
 # ------------------------------------------------------------------ reading beliefs
@@ -141,8 +150,11 @@ def _read_batch(belief: BeliefModel, data: ContextData, contexts: np.ndarray,
     action_prev = None if actions is None else actions[:, p - 1]
     pred = belief.reward_decoder(mu_p, s[:, p - 1], s[:, p], action_prev)  # (B, P)
     target = belief.reward_target(next_rewards[:, p - 1])
-    return {"mu": mu_p, "running": running, "kl": kl, "reward_pred": pred,
-            "reward_target": target}
+    out = {"mu": mu_p, "running": running, "kl": kl, "reward_pred": pred,
+           "reward_target": target}
+    if belief.goal_decoder is not None:  # the decoder's normalised goal, back to raw units
+        out["goal_pred"] = belief.goal_decoder(mu_p) * belief.goal_std + belief.goal_mean
+    return out
 
 
 def _last_seen_reward(data: ContextData, frames: np.ndarray,
@@ -176,6 +188,8 @@ def read_beliefs(belief: BeliefModel, data: ContextData, positions: Sequence[int
     out = {"mu": np.full((C, P, L), np.nan), "running": np.full((C, P, L), np.nan),
            "kl": np.full((C, P, L), np.nan),
            "reward_pred": np.full((C, P), np.nan), "reward_target": np.full((C, P), np.nan)}
+    if belief.goal_decoder is not None:
+        out["goal_pred"] = np.full((C, P, belief.config.goal_dim), np.nan)
     readable = np.flatnonzero(lengths > positions.min())  # shorter ones have no probe position
     was_training = belief.training
     belief.eval()
@@ -205,8 +219,9 @@ def read_beliefs(belief: BeliefModel, data: ContextData, positions: Sequence[int
     copy = np.where(source >= starts, copy, np.nan)  # never a reward of another context
     copy = torch.as_tensor(copy, device=belief.reward_mean.device)
     out["reward_copy"] = belief.reward_target(copy).double().cpu().numpy()
-    for key in ("mu", "running", "kl", "state", "state_running"):
-        out[key][~present] = np.nan
+    for key in ("mu", "running", "kl", "state", "state_running", "goal_pred"):
+        if key in out:
+            out[key][~present] = np.nan
     for key in ("reward_pred", "reward_target", "reward_copy"):
         out[key][~transition] = np.nan
     return Readout(**out)
@@ -260,6 +275,14 @@ def _figures(readout: Readout, i: int, here: np.ndarray, labels: np.ndarray, fol
             figures.update({f"goal_r2{suffix}": r2(latent), f"goal_r2_state{suffix}": alone,
                             f"goal_r2_joint{suffix}": joint,
                             f"goal_gain{suffix}": _gain(joint, alone)})
+    figures.update(dict.fromkeys(DECODED_GOAL_METRICS))
+    if goals is not None and readout.goal_pred is not None:
+        goal, decoded = goals[here, i], readout.goal_pred[here, i]
+        ok = np.isfinite(goal).all(1) & np.isfinite(decoded).all(1)
+        if ok.any():
+            figures["goal_r2_decoded"] = r2_score(goal[ok], decoded[ok])
+            figures["goal_error_decoded"] = float(np.sqrt(((goal[ok] - decoded[ok]) ** 2)
+                                                          .mean()))
     target, pred = readout.reward_target[here, i], readout.reward_pred[here, i]
     copy = readout.reward_copy[here, i]
     has_target = np.isfinite(target)
@@ -316,7 +339,7 @@ def probe_beliefs(belief: BeliefModel, data: ContextData,
                 per_task[task][metric][p] = value
     if goals is None:
         for metrics in (result, *per_task.values()):
-            metrics.update(dict.fromkeys(GOAL_METRICS))
+            metrics.update(dict.fromkeys((*GOAL_METRICS, *DECODED_GOAL_METRICS)))
     majority = np.bincount(labels).max() / len(labels)
     result.update(chance=float(majority), tasks=tasks, positions=kept,
                   folds=int(fold.max()) + 1, model_type=belief.model_type, per_task=per_task)
@@ -351,7 +374,9 @@ def format_probe(result: dict) -> str:
         fmt = "{:d}" if metric == "active_dims" else "{:.3f}"
         return [name, *(cell(values, p, fmt) for p in positions)]
 
-    rows = [header] + [metric_row(m, result[m], m) for m in METRICS]
+    shown = [m for m in METRICS if m not in DECODED_GOAL_METRICS
+             or any(v is not None for v in (result[m] or {}).values())]
+    rows = [header] + [metric_row(m, result[m], m) for m in shown]
     rows.append(["contexts", *(cell(result["contexts"], p, "{:d}") for p in positions)])
     rows.append(["variations", *(cell(result["variations"], p, "{:d}") for p in positions)])
     per_task = result.get("per_task") or {}

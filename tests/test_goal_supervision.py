@@ -90,7 +90,8 @@ def test_unknown_goals_are_left_out_and_a_model_without_the_head_ignores_goals()
     assert torch.isfinite(partial["loss"])
     # the goal term is that of the first two rows alone
     known = batch["goals"][:2, 1:]
-    assert float(partial["goal_mse"].detach()) == pytest.approx(float((known ** 2).mean()), rel=1e-5)
+    expected = float((known ** 2).mean())
+    assert float(partial["goal_mse"].detach()) == pytest.approx(expected, rel=1e-5)
     plain = build_belief("gru", state_dim=4, **tiny_sizes("gru"))
     torch.manual_seed(0)
     with_goals = plain.elbo(batch)

@@ -299,3 +299,35 @@ def test_goal_gain_is_zero_where_the_state_shows_the_goal():
     for p in (5, H):
         assert result["goal_r2_state"][p] > 0.95
         assert abs(result["goal_gain"][p]) < 0.05
+
+
+def test_a_goal_decoders_own_goal_is_scored_without_a_fit():
+    """A belief whose goal decoder reads the goal's x off latent 0 (the reward mean, which is
+    the goal's x here) and a fixed y and z: its decoded goal is exact once a reward is seen,
+    the prior's is not; a model without a goal decoder has no such figures."""
+    H = 15
+    data = synthetic(tasks=1, variations=12, lengths=(2 * H,), episode_len=H)
+    data.goals[:, 1] = 0.5
+    data.next_rewards[:] = data.goals[:, 0]
+    belief = RewardMeanBelief(BeliefConfig(state_dim=S, latent_dim=3, beta_goal=1.0,
+                                           goal_dim=3))
+    belief.set_normalization(goal_mean=[0.0, 0.25, 0.0], goal_std=[1.0, 1.0, 2.0])
+    with torch.no_grad():  # raw goal = (W mu + b) * std + mean = (mu_0, 0.5, 0.5)
+        head = belief.goal_decoder[-1]
+        head.weight.zero_()
+        head.weight[0, 0] = 1.0
+        head.bias.copy_(torch.tensor([0.0, 0.25, 0.25]))
+    result = probe_beliefs(belief, data, positions=(1, 5, H, H + 1))
+    for p in (5, H, H + 1):
+        assert result["goal_r2_decoded"][p] == pytest.approx(1.0, abs=1e-6)
+        assert result["goal_error_decoded"][p] == pytest.approx(0.0, abs=1e-6)
+    # at p = 1 nothing is seen: the decoded x is 0, off by the goal's x
+    rms = float(np.sqrt((data.goals[data.context_starts, 0] ** 2).mean() / 3))
+    assert result["goal_error_decoded"][1] == pytest.approx(rms, rel=1e-5)
+    assert result["goal_r2_decoded"][1] < 0
+    assert result["per_task"]["task-0"]["goal_r2_decoded"][H] == pytest.approx(1.0, abs=1e-6)
+    assert "goal_error_decoded" in format_probe(result)
+    plain = probe_beliefs(RewardMeanBelief(BeliefConfig(state_dim=S, latent_dim=3)), data,
+                          positions=(5,))
+    assert plain["goal_r2_decoded"][5] is None and plain["goal_error_decoded"][5] is None
+    assert "goal_r2_decoded" not in format_probe(plain)
