@@ -63,12 +63,20 @@ BELIEFS = {
     # (privileged, pretraining only), weighted as the reward term; CRAFT at its default 1e-4
     "craft-goal": ("craft", ["--goal-weight", "10"]),
     "gru-goal": ("gru", ["--goal-weight", "10"]),
+    # the same on BOReL's relabelled rewards: each meta-episode's states also come with the
+    # rewards (and goal) of RELABEL other training variations, so the goal must be read from
+    # the rewards, not from where the scripted arm went
+    "gru-goal-relabel": ("gru", ["--goal-weight", "10", "--relabel"]),
+    "craft-goal-relabel": ("craft", ["--goal-weight", "10", "--relabel"]),
 }
+RELABEL = 4  # relabelled reward sequences per meta-episode in the relabelled collections
 # what the bars say of a belief system beside craft-frozen
 BELIEF_NOTES = {"gru-frozen": "the same recipe", "craft-finetune": "then its online ELBO",
                 "craft-lr1e-4-frozen": "pretrained at --lr 1e-4",
                 "craft-goal-frozen": "pretrained with --goal-weight 10",
-                "gru-goal-frozen": "pretrained with --goal-weight 10"}
+                "gru-goal-frozen": "pretrained with --goal-weight 10",
+                "gru-goal-relabel-frozen": "pretrained with --goal-weight 10 --relabel",
+                "craft-goal-relabel-frozen": "pretrained with --goal-weight 10 --relabel"}
 # system -> (`craft finetune` flags, the belief key it starts from or None)
 SYSTEMS = {
     "none": (["--belief", "none"], None),
@@ -84,6 +92,10 @@ SYSTEMS = {
     "craft-lr1e-4-frozen": (["--belief", "craft", "--belief-mode", "frozen"], "craft-lr1e-4"),
     "craft-goal-frozen": (["--belief", "craft", "--belief-mode", "frozen"], "craft-goal"),
     "gru-goal-frozen": (["--belief", "gru", "--belief-mode", "frozen"], "gru-goal"),
+    "gru-goal-relabel-frozen": (["--belief", "gru", "--belief-mode", "frozen"],
+                                "gru-goal-relabel"),
+    "craft-goal-relabel-frozen": (["--belief", "craft", "--belief-mode", "frozen"],
+                                  "craft-goal-relabel"),
 }
 # the noisy oracles: system -> the std of their goal's error
 ORACLE_NOISE = {s: float(flags[-1]) for s, (flags, _) in SYSTEMS.items()
@@ -219,21 +231,31 @@ def prepare(task: str, out: Path, args, log: Path) -> dict[str, Path]:
     if not wanted:
         return {}
     shape = ["--episodes-per-meta", args.episodes_per_meta, "--max-steps", args.max_steps]
-    scripted, random = out / "scripted", out / "random"
+    relabel = any("--relabel" in BELIEFS[b][1] for b in wanted)
     collect = []
-    if not (scripted / "meta" / "info.json").exists():
-        collect.append(["collect", scripted, "--benchmark", task, "--split", "train",
-                        "--variations", 50, "--meta-episodes", 4, *shape, "--noise",
-                        "0,0.5,1,2", "--workers", 1, "--seed", args.seed, "--quiet",
-                        *(["--resume"] if scripted.exists() else [])])
-    if not (random / "meta" / "info.json").exists():
-        collect.append(["collect", random, "--benchmark", task, "--split", "train",
-                        "--variations", 50, "--meta-episodes", 2, *shape, "--policy", "random",
-                        "--workers", 1, "--seed", args.seed, "--quiet",
-                        *(["--resume"] if random.exists() else [])])
+    # the relabelled collections hold the same real frames (the same seeds) and K relabels
+    for suffix, extra in (("", []), (f"-relabel{RELABEL}", ["--relabel", RELABEL])):
+        if extra and not relabel:
+            continue
+        scripted, random = out / f"scripted{suffix}", out / f"random{suffix}"
+        if not (scripted / "meta" / "info.json").exists():
+            collect.append(["collect", scripted, "--benchmark", task, "--split", "train",
+                            "--variations", 50, "--meta-episodes", 4, *shape, "--noise",
+                            "0,0.5,1,2", "--workers", 1, "--seed", args.seed, "--quiet", *extra,
+                            *(["--resume"] if scripted.exists() else [])])
+        if not (random / "meta" / "info.json").exists():
+            collect.append(["collect", random, "--benchmark", task, "--split", "train",
+                            "--variations", 50, "--meta-episodes", 2, *shape, "--policy",
+                            "random", "--workers", 1, "--seed", args.seed, "--quiet", *extra,
+                            *(["--resume"] if random.exists() else [])])
     run_all(collect, args.jobs, log)
+
+    def data(belief: str) -> list[Path]:
+        suffix = f"-relabel{RELABEL}" if "--relabel" in BELIEFS[belief][1] else ""
+        return [out / f"scripted{suffix}", out / f"random{suffix}"]
+
     beliefs = {b: out / f"pretrain-{b}" for b in wanted}
-    run_all([["pretrain", scripted, random, "--out", beliefs[b], "--belief", BELIEFS[b][0],
+    run_all([["pretrain", *data(b), "--out", beliefs[b], "--belief", BELIEFS[b][0],
               "--steps", args.pretrain_steps, "--batch-size", 10, "--checkpoint-every", 100,
               "--seed", args.seed, "--quiet", *BELIEFS[b][1],
               *(["--resume"] if beliefs[b].exists() else [])]

@@ -212,6 +212,10 @@ def test_pretrain_relabel_runs_records_and_refuses(relabelled, tmp_path):
     assert config["relabel"] is True and config["data"]["train_views"] == 4
     with pytest.raises(ValueError, match="relabel True \\(asked False\\)"):
         pretrain(tiny(run, relabel=False, resume=True, steps=6))
+    # goal supervision decodes each view's own goal (a relabelled view's is its relabel's)
+    supervised = pretrain(tiny(tmp_path / "goal", goal_weight=5.0))
+    lines = [json.loads(x) for x in (supervised / "metrics.jsonl").read_text().splitlines()]
+    assert all(np.isfinite(x["goal_mse"]) for x in lines if "loss" in x)
     plain = tmp_path / "plain"
     collect(CollectConfig(out=plain, benchmark="reach-v3", split="train", variations=2,
                           episodes_per_meta=1, max_steps=10, workers=1), show_progress=False)
