@@ -28,9 +28,11 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -qq --disable-pip-version-check --upgrade pip
 	@# pip's progress (what it collects, downloads, installs), not its warnings: setuptools'
 	@# notes on the editable build are Python warnings (PYTHONWARNINGS), pip's own are lines
-	@# "WARNING: ..." (e.g. an index of the local pip config that is not there); errors stay
+	@# "WARNING: ..." (e.g. an index of the local pip config that is not there) and its
+	@# resolver's advice "INFO: ..." (when it tries several versions of one of Ray's
+	@# dependencies: "This is taking longer than usual"); errors stay
 	PYTHONWARNINGS=ignore::UserWarning $(PY) -m pip install --disable-pip-version-check \
-	  -e ".[test,cluster]" 2>&1 | { grep --line-buffered -v '^WARNING: ' || true; }
+	  -e ".[test,cluster]" 2>&1 | { grep --line-buffered -v -E '^(WARNING|INFO): ' || true; }
 	touch $(STAMP)
 
 lint: $(STAMP)
