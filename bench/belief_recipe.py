@@ -73,6 +73,10 @@ SETTINGS: dict[str, tuple[str, list[str]]] = {
     # variations' hidden goal, weighted as the reward term
     "recipe-goal10": ("craft", ["--goal-weight", "10"]),
     "gru-recipe-goal10": ("gru", ["--goal-weight", "10"]),
+    # ... on BOReL's relabelled rewards as well: the goal of a context must be read from its
+    # rewards, since its states are shared with 4 other goals
+    "recipe-relabel-goal10": ("craft", ["--relabel", "--goal-weight", "10"]),
+    "gru-recipe-relabel-goal10": ("gru", ["--relabel", "--goal-weight", "10"]),
     "varibad": ("varibad", ["--recipe", "paper"]),
     "varibad-recipe": ("varibad", []),
 }
