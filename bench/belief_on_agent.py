@@ -21,7 +21,6 @@ import argparse
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from craft_data.benchmarks import load_benchmark
@@ -30,6 +29,7 @@ from craft_data.vector_env import Assignment
 from craft_model import load_belief
 from pipelines.cluster import make_vector_env
 from pipelines.probe import probe_beliefs
+from pipelines.rl.belief_updates import MetaEpisodeBuffer
 from pipelines.rl.checkpoints import load_policy
 from pipelines.rl.rollout import PolicyActor, RandomActor, ScriptedActor, play
 from pipelines.rl.scoring import meta_episode_seed
@@ -49,7 +49,9 @@ def meta_episodes(agent: str, args) -> ContextData:
     """One meta-episode per variation of ``args.split`` played by ``agent``, as contexts."""
     tasks = load_benchmark(args.benchmark, args.split, args.variations, 0)
     pairs = [(i, v) for i, task in enumerate(tasks) for v in range(len(task.variations))]
-    states, rewards, goals, names, groups = [], [], [], [], []
+    # one context per variation: each its own group, as the probe's folds hold out variations
+    played = MetaEpisodeBuffer(len(pairs), args.episodes_per_meta * args.max_steps,
+                               with_actions=False, episode_len=args.max_steps, with_goals=True)
     actor = actor_of(agent, torch.device("cpu"))
     n = min(args.num_envs, len(pairs))
     with make_vector_env(tasks, num_envs=n, workers=1, episodes_per_meta=args.episodes_per_meta,
@@ -59,20 +61,10 @@ def meta_episodes(agent: str, args) -> ContextData:
             padded = batch + [batch[-1]] * (n - len(batch))
             rollout = play(venv, actor, [Assignment(i, v, meta_episode_seed(args.seed, tasks[i], v))
                                          for i, v in padded])
-            for k, (i, v) in enumerate(batch):
-                states.append(rollout.states[:, k])
-                rewards.append(rollout.rewards[:, k])
-                goals.append(rollout.goals[:, k])
-                names.append(tasks[i].name)
-                groups.append(i * 1_000_003 + v)
-    T = args.episodes_per_meta * args.max_steps
-    C = len(states)
-    resets = np.tile(np.arange(T) % args.max_steps == 0, C)
-    return ContextData(
-        states=np.concatenate(states), next_rewards=np.concatenate(rewards), resets=resets,
-        episode_last=np.roll(resets, -1), context_starts=np.arange(C, dtype=np.int64) * T,
-        context_lengths=np.full(C, T, np.int64), context_tasks=names,
-        context_groups=np.asarray(groups, np.int64), goals=np.concatenate(goals))
+            for k in range(len(batch)):
+                played.add(rollout.states[:, k], rollout.rewards[:, k], None,
+                           rollout.tasks[k], rollout.goals[:, k])
+    return played.data
 
 
 def main() -> None:

@@ -231,13 +231,16 @@ def prepare(task: str, out: Path, args, log: Path) -> dict[str, Path]:
     if not wanted:
         return {}
     shape = ["--episodes-per-meta", args.episodes_per_meta, "--max-steps", args.max_steps]
-    relabel = any("--relabel" in BELIEFS[b][1] for b in wanted)
+
+    def suffix(belief: str) -> str:
+        """Which collections a belief pretrains on: the relabelled ones hold the same real
+        frames (the same seeds) and RELABEL relabels."""
+        return f"-relabel{RELABEL}" if "--relabel" in BELIEFS[belief][1] else ""
+
     collect = []
-    # the relabelled collections hold the same real frames (the same seeds) and K relabels
-    for suffix, extra in (("", []), (f"-relabel{RELABEL}", ["--relabel", RELABEL])):
-        if extra and not relabel:
-            continue
-        scripted, random = out / f"scripted{suffix}", out / f"random{suffix}"
+    for name in sorted({suffix(b) for b in wanted}):
+        extra = ["--relabel", RELABEL] if name else []
+        scripted, random = out / f"scripted{name}", out / f"random{name}"
         if not (scripted / "meta" / "info.json").exists():
             collect.append(["collect", scripted, "--benchmark", task, "--split", "train",
                             "--variations", 50, "--meta-episodes", 4, *shape, "--noise",
@@ -251,8 +254,7 @@ def prepare(task: str, out: Path, args, log: Path) -> dict[str, Path]:
     run_all(collect, args.jobs, log)
 
     def data(belief: str) -> list[Path]:
-        suffix = f"-relabel{RELABEL}" if "--relabel" in BELIEFS[belief][1] else ""
-        return [out / f"scripted{suffix}", out / f"random{suffix}"]
+        return [out / f"scripted{suffix(belief)}", out / f"random{suffix(belief)}"]
 
     beliefs = {b: out / f"pretrain-{b}" for b in wanted}
     run_all([["pretrain", *data(b), "--out", beliefs[b], "--belief", BELIEFS[b][0],
