@@ -212,7 +212,8 @@ def test_pretrain_relabel_runs_records_and_refuses(relabelled, tmp_path):
     assert config["relabel"] is True and config["data"]["train_views"] == 4
     with pytest.raises(ValueError, match="relabel True \\(asked False\\)"):
         pretrain(tiny(run, relabel=False, resume=True, steps=6))
-    # goal supervision decodes each view's own goal (a relabelled view's is its relabel's)
+    # goal supervision trains on the relabelled views too (which goal each view carries is
+    # the windows test's above): every update's goal loss is a number, not NaN
     supervised = pretrain(tiny(tmp_path / "goal", goal_weight=5.0))
     lines = [json.loads(x) for x in (supervised / "metrics.jsonl").read_text().splitlines()]
     assert all(np.isfinite(x["goal_mse"]) for x in lines if "loss" in x)
