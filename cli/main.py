@@ -102,8 +102,9 @@ def collect(
     max_steps: Annotated[int, typer.Option(help="Steps per episode.")] = 500,
     noise: Annotated[str, typer.Option(
         help="Action-noise std, comma-separated; meta-episodes cycle through the list.")] = "0.0",
-    policy: Annotated[str, typer.Option(help="scripted (sees the true goal) or random.")] =
-        "scripted",
+    policy: Annotated[str, typer.Option(
+        help="scripted (sees the true goal), random, or a craft finetune run: its agent's mean "
+             "action (and frozen belief), to which --noise is added.")] = "scripted",
     actions: Annotated[bool, typer.Option("--actions/--no-actions",
                                           help="Record the action column.")] = True,
     workers: Annotated[int, typer.Option(help="Simulation processes.")] = 2,

@@ -13,6 +13,13 @@ at every step the rollout also asks the env's own reward function what the same 
 earned had the goal been each of theirs (``next.reward_relabel``), without touching the real
 step. A belief trained on those cannot read the goal off where the arm went: only the rewards
 tell the relabelled contexts apart.
+
+A third kind of actor, beside the scripted and the random policy, is a trained agent
+(``craft collect --policy RUN``): an object with the :class:`StepActor` methods, made by the
+pipeline (this package knows nothing of models) and handed to :func:`run_meta_episode`. It
+sees what a meta-RL agent sees, the state with the goal zeroed and the rewards; its
+meta-episodes are the trajectories of a policy that has to find the goal, where the scripted
+arm goes straight to it.
 """
 
 from __future__ import annotations
@@ -20,6 +27,7 @@ from __future__ import annotations
 import warnings
 import zlib
 from dataclasses import dataclass
+from typing import Protocol
 
 import metaworld
 import numpy as np
@@ -30,6 +38,21 @@ from craft_data.benchmarks import ACTION_DIM, GOAL_SLICE, STATE_DIM
 from craft_data.staging import stage_meta_episode
 
 POLICIES = ("scripted", "random")
+
+
+class StepActor(Protocol):
+    """A trained agent acting in one meta-episode at a time (``craft collect --policy RUN``)."""
+
+    def begin(self, seed: int) -> None:
+        """A new meta-episode; ``seed`` decides whatever the agent draws in it."""
+
+    def act(self, state: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """Its action (A,) at ``state`` (S,), the goal zeroed, before clipping and noise;
+        ``goal`` (3,) is privileged, for an oracle's agent only."""
+
+    def observe(self, reward: float, episode_end: bool, executed: np.ndarray) -> None:
+        """What the step gave: the reward of arriving at the next state, whether the episode
+        ended with it, and the action as executed."""
 
 
 @dataclass(frozen=True)
@@ -61,6 +84,8 @@ class MetaEpisodeSpec:
 # A separate key for the relabel draw: the rollout's own stream (noise, random actions) must
 # not change when relabelling is switched on.
 RELABEL_KEY = zlib.crc32(b"relabel")
+# and one for what an agent draws (a noisy oracle's goal error)
+AGENT_KEY = zlib.crc32(b"agent")
 
 
 def relabel_draw(seed: int, task_name: str, variation_index: int, meta_episode: int,
@@ -147,8 +172,11 @@ def scripted_action(policy, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
     return policy.get_action(privileged)
 
 
-def run_meta_episode(spec: MetaEpisodeSpec) -> dict[str, np.ndarray]:
-    """Run ``spec`` and return its frames as arrays of length episodes x max_steps.
+def run_meta_episode(spec: MetaEpisodeSpec, agent: StepActor | None = None
+                     ) -> dict[str, np.ndarray]:
+    """Run ``spec`` and return its frames as arrays of length episodes x max_steps. A spec whose
+    policy is an agent's run (not one of ``POLICIES``) is played by ``agent``: its action at
+    every state, plus the spec's noise, clipped.
 
     Keys: ``observation.state`` (N, 39) float32 with the goal zeroed, ``observation.goal``
     (N, 3), ``action`` (N, 4), ``next.reward`` (N,), ``next.done`` (N,), ``next.success`` (N,),
@@ -171,12 +199,20 @@ def run_meta_episode(spec: MetaEpisodeSpec) -> dict[str, np.ndarray]:
         VARIATION_INDEX_RELABEL,
     )
 
+    if spec.policy in POLICIES and agent is not None:
+        raise ValueError(f"a {spec.policy} meta-episode is played without an agent")
+    if spec.policy not in POLICIES and agent is None:
+        raise ValueError(f"policy {spec.policy!r} is an agent's run: pass the agent")
     env, policy = _CACHE.get(spec.task_name)
     env.set_task(spec.task)
     env.max_path_length = max(env.max_path_length, spec.max_steps)
     seeds = spec.rng_seed()
     rng = np.random.default_rng(seeds)
     reset_seeds = seeds.generate_state(spec.episodes)
+    if agent is not None:
+        # its own stream, so that the noise and the resets are those of any other policy
+        agent.begin(int(np.random.SeedSequence(seeds.entropy, spawn_key=(
+            *seeds.spawn_key, AGENT_KEY)).generate_state(1)[0]))
 
     n = spec.episodes * spec.max_steps
     out = {
@@ -204,11 +240,16 @@ def run_meta_episode(spec: MetaEpisodeSpec) -> dict[str, np.ndarray]:
         for episode in range(spec.episodes):
             obs, _ = env.reset(seed=int(reset_seeds[episode]))
             goal = np.asarray(env._get_pos_goal(), np.float32)
-            for _ in range(spec.max_steps):
+            for step in range(spec.max_steps):
                 if spec.policy == "random":
                     action = rng.uniform(-1.0, 1.0, ACTION_DIM)
                 else:
-                    action = scripted_action(policy, obs, goal)
+                    if agent is not None:
+                        seen = np.array(obs, np.float32)
+                        seen[GOAL_SLICE] = 0.0
+                        action = agent.act(seen, goal)
+                    else:
+                        action = scripted_action(policy, obs, goal)
                     if spec.noise > 0:
                         action = action + rng.normal(0.0, spec.noise, ACTION_DIM)
                 action = np.clip(action, -1.0, 1.0).astype(np.float32)
@@ -217,6 +258,8 @@ def run_meta_episode(spec: MetaEpisodeSpec) -> dict[str, np.ndarray]:
                 out[ACTION][i] = action
                 obs, reward, _terminated, _truncated, info = env.step(action)
                 out[REWARD][i] = reward
+                if agent is not None:
+                    agent.observe(float(reward), step == spec.max_steps - 1, action)
                 if k:
                     out[REWARD_RELABEL][i] = relabelled_rewards(env, obs, action, relabel_goals)
                 out[SUCCESS][i] = bool(info["success"])
@@ -226,7 +269,8 @@ def run_meta_episode(spec: MetaEpisodeSpec) -> dict[str, np.ndarray]:
     return out
 
 
-def simulate_and_stage(root, spec: MetaEpisodeSpec) -> int:
-    """Worker entry point: run ``spec`` and stage it in the collection at ``root``."""
-    stage_meta_episode(root, spec.index, run_meta_episode(spec))
+def simulate_and_stage(root, spec: MetaEpisodeSpec, agent: StepActor | None = None) -> int:
+    """Worker entry point: run ``spec`` (with ``agent``, see :func:`run_meta_episode`) and stage
+    it in the collection at ``root``."""
+    stage_meta_episode(root, spec.index, run_meta_episode(spec, agent))
     return spec.index

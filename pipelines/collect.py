@@ -1,4 +1,6 @@
-"""``craft collect``: scripted MetaWorld meta-episodes into a LeRobot v3.0 dataset.
+"""``craft collect``: MetaWorld meta-episodes into a LeRobot v3.0 dataset, played by the
+scripted policies, uniform random actions, or a trained agent (``policy`` a ``craft finetune``
+run: :class:`AgentActor`).
 
 Workers (separate processes) simulate meta-episodes and stage them; this process appends them
 to the dataset in canonical order (task, variation, meta-episode), so the frames depend only on
@@ -14,6 +16,7 @@ shards it has.
 
 from __future__ import annotations
 
+import json
 import multiprocessing
 import shutil
 import time
@@ -22,6 +25,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from craft_data.benchmarks import (
     ACTION_DIM,
@@ -74,6 +78,9 @@ from pipelines.cluster import check_backend, init_ray
 from pipelines.config_file import check_at_least
 from pipelines.output_lock import locks_output
 from pipelines.progress import FrameProgress
+from pipelines.rl.checkpoints import POLICY_CONFIG, load_policy
+from pipelines.rl.rollout import PolicyActor, torch_threads
+from pipelines.run_dir import last_checkpoint
 
 # Settings that decide a collection's content; a resume must match them exactly.
 IDENTITY_FIELDS = ("benchmark", "split", "variations", "meta_episodes", "episodes_per_meta",
@@ -92,7 +99,7 @@ class CollectConfig:
     episodes_per_meta: int = 10  # n_H: consecutive episodes on one variation
     max_steps: int = 500  # steps per episode (MetaWorld's horizon)
     noise: tuple[float, ...] = (0.0,)  # action-noise std per meta-episode, cycled
-    policy: str = "scripted"  # scripted (sees the true goal) or random
+    policy: str = "scripted"  # scripted (sees the true goal), random, or a finetune run's agent
     record_actions: bool = True
     workers: int = 2
     seed: int = 0
@@ -123,7 +130,7 @@ class CollectConfig:
         if any(x < 0 or not np.isfinite(x) for x in self.noise):
             raise ValueError(f"--noise values must be finite and >= 0, got {list(self.noise)}")
         if self.policy not in POLICIES:
-            raise ValueError(f"unknown --policy {self.policy!r}; valid: {', '.join(POLICIES)}")
+            agent_record(self.policy)  # refuses what is not a finetune run
         if not 0 <= self.relabel < self.variations:
             raise ValueError(f"--relabel must be in 0..{self.variations - 1} (other variations "
                              f"of a task among --variations {self.variations}), "
@@ -173,6 +180,61 @@ class CollectResult:
         return self.frames / self.seconds if self.seconds > 0 else 0.0
 
 
+# -- a trained agent as the actor ---------------------------------------------------------------
+
+# the agents loaded in this process, by run: a worker plays many meta-episodes of one
+_AGENTS: dict[str, PolicyActor] = {}
+
+
+class AgentActor:
+    """A ``craft finetune`` run's last policy, with its belief frozen, playing
+    ``craft collect``'s meta-episodes (``craft_data.rollout.StepActor``): its mean action at
+    the state with the goal zeroed, to which the collection's ``--noise`` is added; its belief
+    stepped on the states, rewards and executed actions as in training (an oracle's agent reads
+    the goal, as it was trained to). Pickled as its run's path, loaded once per process.
+
+        collect(CollectConfig(out, benchmark="reach-v3", policy="runs/none-s0", noise=(0.5,)))
+    """
+
+    def __init__(self, run: str | Path) -> None:
+        self.run = str(run)
+
+    def _actor(self) -> PolicyActor:
+        if self.run not in _AGENTS:
+            device = torch.device("cpu")
+            _AGENTS[self.run] = PolicyActor(*load_policy(Path(self.run), device), device)
+        return _AGENTS[self.run]
+
+    def begin(self, seed: int) -> None:
+        self._actor().begin(1, [seed])  # a noisy oracle's goal error comes from the seed
+
+    def act(self, state: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        with torch_threads(1):  # one environment: the worker's own core
+            return self._actor().act(state[None], goal[None].astype(np.float32)).action[0]
+
+    def observe(self, reward: float, episode_end: bool, executed: np.ndarray) -> None:
+        self._actor().observe(np.array([reward], np.float32), np.array([episode_end]),
+                              executed[None])
+
+
+def agent_record(run: str) -> dict:
+    """What a collection records of the agent at ``run`` (its checkpoint, belief, training); a
+    ValueError if ``run`` is neither a policy name nor a finetune run."""
+    checkpoint = last_checkpoint(Path(run))
+    if checkpoint is None or not (checkpoint / POLICY_CONFIG).exists():
+        raise ValueError(f"--policy {run!r} is neither {' nor '.join(POLICIES)} nor a craft "
+                         "finetune run (no checkpoints/last with a policy)")
+    config_file = Path(run) / "config.json"
+    trained = json.loads(config_file.read_text()) if config_file.exists() else {}
+    return {"checkpoint": checkpoint.name,
+            **{k: trained[k] for k in ("belief", "belief_mode", "benchmark", "frames", "seed")
+               if k in trained}}
+
+
+def agent_of(config: CollectConfig) -> AgentActor | None:
+    return None if config.policy in POLICIES else AgentActor(config.policy)
+
+
 def meta_episode_specs(config: CollectConfig, tasks: list[TaskVariations]) -> list[MetaEpisodeSpec]:
     """Every meta-episode of the collection, in canonical order."""
     specs = []
@@ -212,6 +274,7 @@ def collection_settings(config: CollectConfig, tasks: list[TaskVariations]) -> d
         "tasks": {t.name: t.split for t in tasks},
         "total_meta_episodes": len(tasks) * config.variations * config.meta_episodes,
         "collect_flags": config.flags(),
+        **({"agent": agent_record(config.policy)} if config.policy not in POLICIES else {}),
         "observation_note": "observation.state has the goal (dims 36-38) zeroed; "
                             "observation.goal is privileged and never a model input",
         **({"relabel_note": f"next.reward_relabel: the reward of each step under the goals of "
@@ -265,10 +328,11 @@ def check_existing(config: CollectConfig, settings: dict) -> bool:
     if not config.resume:
         raise CollectionError(f"{config.out} exists; pass --resume to continue that collection, "
                               "or choose another OUT")
-    differing = [k for k in (*IDENTITY_FIELDS, "tasks")
-                 if existing.get(k, IDENTITY_DEFAULTS.get(k)) != settings[k]]
+    differing = [k for k in (*IDENTITY_FIELDS, "tasks", "agent")
+                 if existing.get(k, IDENTITY_DEFAULTS.get(k)) != settings.get(k)]
     if differing:
-        shown = ", ".join(f"{k} {existing.get(k)!r} (asked {settings[k]!r})" for k in differing)
+        shown = ", ".join(f"{k} {existing.get(k)!r} (asked {settings.get(k)!r})"
+                          for k in differing)
         raise CollectionError(f"{config.out} was collected with other settings: {shown}")
     status = collection_status(config.out)
     if status.complete:
@@ -305,7 +369,7 @@ def collect(config: CollectConfig, show_progress: bool = True) -> CollectResult:
         description="collect",
     ) as progress:
         futures: dict[int, Future] = {
-            s.index: pool.submit(simulate_and_stage, config.out, s)
+            s.index: pool.submit(simulate_and_stage, config.out, s, agent_of(config))
             for s in specs[first:] if s.index not in staged
         }
         for spec in specs[first:]:
@@ -334,8 +398,8 @@ def shard_count(config: CollectConfig, remaining: int) -> int:
     return max(-(-frames // config.commit_every_frames), SHARDS_PER_WORKER * config.workers)
 
 
-def collect_shard(specs: list[MetaEpisodeSpec], record_actions: bool,
-                  repo_id: str, relabel: int = 0) -> dict[str, bytes]:
+def collect_shard(specs: list[MetaEpisodeSpec], record_actions: bool, repo_id: str,
+                  relabel: int = 0, agent: AgentActor | None = None) -> dict[str, bytes]:
     """Ray task: ``specs`` (consecutive meta-episodes) as a finished LeRobot dataset, built in
     a temporary directory of the worker's machine and returned as its files' bytes."""
     silence_lerobot_logging()
@@ -345,7 +409,7 @@ def collect_shard(specs: list[MetaEpisodeSpec], record_actions: bool,
                                  collection_features(STATE_DIM, ACTION_DIM, record_actions,
                                                      relabel=relabel))
         for spec in specs:
-            for columns in _split_episodes(spec, run_meta_episode(spec), record_actions):
+            for columns in _split_episodes(spec, run_meta_episode(spec, agent), record_actions):
                 save_episode_arrays(dataset, spec.task_name, columns)
         dataset.finalize()
         return pack_dataset(root)
@@ -383,7 +447,8 @@ def collect_on_ray(config: CollectConfig, tasks: list[TaskVariations],
                 while queue and len(pending) < config.workers:
                     first, end = queue.pop(0)
                     ref = run_shard.remote(specs[first:end], config.record_actions,
-                                           config.repo_id, config.relabel)
+                                           config.repo_id, config.relabel,
+                                           agent_of(config))
                     pending[ref] = (first, end)
                 (ref,), _ = ray.wait(list(pending), num_returns=1)
                 first, end = pending.pop(ref)
