@@ -21,7 +21,11 @@ policy can find it only through the rewards. For each task the script
    online ELBO), ``craft-lr1e-4-frozen`` (CRAFT pretrained at the step size that
    docs/belief_recipe.md found better for it), and ``craft-goal-frozen`` and
    ``gru-goal-frozen`` (pretrained with ``--goal-weight``: also decoding the training
-   variations' hidden goal, then frozen),
+   variations' hidden goal, then frozen), ``gru-goal-relabel-frozen`` and
+   ``craft-goal-relabel-frozen`` (the same on relabelled collections, ``--relabel``), and
+   ``gru-goal-relabel-agents-frozen`` and ``craft-goal-relabel-agents-frozen`` (the same with
+   ``AGENT_DATA``'s collections added: meta-episodes that seed 0 of ``none`` and of
+   ``gru-goal-relabel-frozen`` play, ``craft collect --policy RUN``; those runs train first),
 4. scores every run with ``craft evaluate --split test``: the ML1 test variations, goals never
    trained on, mean action, one meta-episode of n_H episodes per variation,
 5. prints, and writes to ``OUT/learning_check.md`` (and ``--doc``), per task and system the
@@ -68,15 +72,30 @@ BELIEFS = {
     # the rewards, not from where the scripted arm went
     "gru-goal-relabel": ("gru", ["--goal-weight", "10", "--relabel"]),
     "craft-goal-relabel": ("craft", ["--goal-weight", "10", "--relabel"]),
+    # the same, with the meta-episodes of trained agents added (AGENT_DATA): trajectories of
+    # policies that have to find the goal, as the agent given the belief will play them
+    "gru-goal-relabel-agents": ("gru", ["--goal-weight", "10", "--relabel"]),
+    "craft-goal-relabel-agents": ("craft", ["--goal-weight", "10", "--relabel"]),
 }
 RELABEL = 4  # relabelled reward sequences per meta-episode in the relabelled collections
+# belief key -> the systems whose AGENT_SEED runs each play a collection of their own
+# (`craft collect --policy RUN`, relabelled, noised) that the belief also pretrains on; those
+# runs are trained first, and their systems need beliefs without agent data
+AGENT_DATA = {"gru-goal-relabel-agents": ["none", "gru-goal-relabel-frozen"],
+              "craft-goal-relabel-agents": ["none", "gru-goal-relabel-frozen"]}
+AGENT_SEED = 0
+AGENT_NOISE = "0,0.5,1"  # cycled over an agent collection's meta-episodes, on its mean action
 # what the bars say of a belief system beside craft-frozen
 BELIEF_NOTES = {"gru-frozen": "the same recipe", "craft-finetune": "then its online ELBO",
                 "craft-lr1e-4-frozen": "pretrained at --lr 1e-4",
                 "craft-goal-frozen": "pretrained with --goal-weight 10",
                 "gru-goal-frozen": "pretrained with --goal-weight 10",
                 "gru-goal-relabel-frozen": "pretrained with --goal-weight 10 --relabel",
-                "craft-goal-relabel-frozen": "pretrained with --goal-weight 10 --relabel"}
+                "craft-goal-relabel-frozen": "pretrained with --goal-weight 10 --relabel",
+                "gru-goal-relabel-agents-frozen": "pretrained with --goal-weight 10 --relabel, "
+                                                  "agents' meta-episodes added",
+                "craft-goal-relabel-agents-frozen": "pretrained with --goal-weight 10 "
+                                                    "--relabel, agents' meta-episodes added"}
 # system -> (`craft finetune` flags, the belief key it starts from or None)
 SYSTEMS = {
     "none": (["--belief", "none"], None),
@@ -96,6 +115,10 @@ SYSTEMS = {
                                 "gru-goal-relabel"),
     "craft-goal-relabel-frozen": (["--belief", "craft", "--belief-mode", "frozen"],
                                   "craft-goal-relabel"),
+    "gru-goal-relabel-agents-frozen": (["--belief", "gru", "--belief-mode", "frozen"],
+                                       "gru-goal-relabel-agents"),
+    "craft-goal-relabel-agents-frozen": (["--belief", "craft", "--belief-mode", "frozen"],
+                                         "craft-goal-relabel-agents"),
 }
 # the noisy oracles: system -> the std of their goal's error
 ORACLE_NOISE = {s: float(flags[-1]) for s, (flags, _) in SYSTEMS.items()
@@ -224,10 +247,18 @@ def bars(task: str, rows: dict[str, list[dict]]) -> list[str]:
     return lines
 
 
-def prepare(task: str, out: Path, args, log: Path) -> dict[str, Path]:
-    """The task's collections and pretrained beliefs (each skipped once it exists; neither
-    where no system of ``--systems`` starts from a belief)."""
-    wanted = sorted({SYSTEMS[s][1] for s in args.systems} - {None})
+def run_dir(out: Path, system: str, seed: int, args) -> Path:
+    return out / f"{system}-{args.ppo_preset}-s{seed}"
+
+
+def agent_collection(out: Path, system: str, args) -> Path:
+    return out / f"agent-{run_dir(out, system, AGENT_SEED, args).name}-relabel{RELABEL}"
+
+
+def prepare(task: str, out: Path, systems: list[str], args, log: Path) -> dict[str, Path]:
+    """The task's collections and pretrained beliefs that ``systems`` start from (each skipped
+    once it exists); an agent collection (AGENT_DATA) needs its agent's run finished."""
+    wanted = sorted({SYSTEMS[s][1] for s in systems} - {None})
     if not wanted:
         return {}
     shape = ["--episodes-per-meta", args.episodes_per_meta, "--max-steps", args.max_steps]
@@ -251,10 +282,19 @@ def prepare(task: str, out: Path, args, log: Path) -> dict[str, Path]:
                             "--variations", 50, "--meta-episodes", 2, *shape, "--policy",
                             "random", "--workers", 1, "--seed", args.seed, "--quiet", *extra,
                             *(["--resume"] if random.exists() else [])])
+    for system in sorted({a for b in wanted for a in AGENT_DATA.get(b, [])}):
+        played = agent_collection(out, system, args)
+        if not (played / "meta" / "info.json").exists():
+            collect.append(["collect", played, "--benchmark", task, "--split", "train",
+                            "--variations", 50, "--meta-episodes", 2, *shape, "--noise",
+                            AGENT_NOISE, "--policy", run_dir(out, system, AGENT_SEED, args),
+                            "--workers", 1, "--seed", args.seed, "--quiet",
+                            "--relabel", RELABEL, *(["--resume"] if played.exists() else [])])
     run_all(collect, args.jobs, log)
 
     def data(belief: str) -> list[Path]:
-        return [out / f"scripted{suffix(belief)}", out / f"random{suffix(belief)}"]
+        return [out / f"scripted{suffix(belief)}", out / f"random{suffix(belief)}",
+                *[agent_collection(out, a, args) for a in AGENT_DATA.get(belief, [])]]
 
     beliefs = {b: out / f"pretrain-{b}" for b in wanted}
     run_all([["pretrain", *data(b), "--out", beliefs[b], "--belief", BELIEFS[b][0],
@@ -297,12 +337,19 @@ def main() -> None:
 
     runs: dict[tuple[str, str, int], Path] = {}
     for task in args.tasks:
-        beliefs = prepare(task, out / task, args, log)
-        commands = []
         for seed in args.ppo_seeds:
             for system in args.systems:
-                run = out / task / f"{system}-{args.ppo_preset}-s{seed}"
-                runs[task, system, seed] = run
+                runs[task, system, seed] = run_dir(out / task, system, seed, args)
+        # first what needs no agent's data (and the agents that data needs), then the rest
+        later = [s for s in args.systems if SYSTEMS[s][1] in AGENT_DATA]
+        agents = {a for s in later for a in AGENT_DATA[SYSTEMS[s][1]]}
+        first = [(s, seed) for seed in args.ppo_seeds for s in args.systems if s not in later]
+        first += [(a, AGENT_SEED) for a in sorted(agents) if (a, AGENT_SEED) not in first]
+        for stage in (first, [(s, seed) for seed in args.ppo_seeds for s in later]):
+            beliefs = prepare(task, out / task, sorted({s for s, _ in stage}), args, log)
+            commands = []
+            for system, seed in stage:
+                run = run_dir(out / task, system, seed, args)
                 if finished(run, frames):
                     continue
                 flags, belief = SYSTEMS[system]
@@ -314,7 +361,7 @@ def main() -> None:
                     "--ppo", f"preset={args.ppo_preset}", "--quiet",
                     *(["--no-experience"] if system != "craft-finetune" else []),
                     *(["--resume"] if (run / "checkpoints" / "last").exists() else [])])
-        run_all(commands, args.jobs, log)
+            run_all(commands, args.jobs, log)
         run_all([["evaluate", run, "--out", run / "eval-test", "--split", "test",
                   "--variations", args.eval_variations, "--workers", 1, "--num-envs", 10,
                   "--quiet"]
