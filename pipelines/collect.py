@@ -362,6 +362,7 @@ def collect(config: CollectConfig, show_progress: bool = True) -> CollectResult:
         return CollectResult(config.out, 0, 0, 0.0)
 
     staged = store.staged()
+    agent = agent_of(config)
     context = multiprocessing.get_context("spawn")  # no inherited torch/lerobot state in workers
     with ProcessPoolExecutor(config.workers, mp_context=context) as pool, FrameProgress(
         total_frames=len(specs) * frames_per_meta, done_frames=first * frames_per_meta,
@@ -369,7 +370,7 @@ def collect(config: CollectConfig, show_progress: bool = True) -> CollectResult:
         description="collect",
     ) as progress:
         futures: dict[int, Future] = {
-            s.index: pool.submit(simulate_and_stage, config.out, s, agent_of(config))
+            s.index: pool.submit(simulate_and_stage, config.out, s, agent)
             for s in specs[first:] if s.index not in staged
         }
         for spec in specs[first:]:
@@ -435,6 +436,7 @@ def collect_on_ray(config: CollectConfig, tasks: list[TaskVariations],
                                            relabel=config.relabel),
                        SETTINGS_FILE, settings)
     if queue:
+        agent = agent_of(config)
         run_shard = ray.remote(num_cpus=1, max_retries=SHARD_RETRIES)(collect_shard)
         with FrameProgress(
             total_frames=len(specs) * frames_per_meta,
@@ -447,8 +449,7 @@ def collect_on_ray(config: CollectConfig, tasks: list[TaskVariations],
                 while queue and len(pending) < config.workers:
                     first, end = queue.pop(0)
                     ref = run_shard.remote(specs[first:end], config.record_actions,
-                                           config.repo_id, config.relabel,
-                                           agent_of(config))
+                                           config.repo_id, config.relabel, agent)
                     pending[ref] = (first, end)
                 (ref,), _ = ray.wait(list(pending), num_returns=1)
                 first, end = pending.pop(ref)
