@@ -8,7 +8,8 @@ attentions cached. For each context length T and each `--kv-dtype` (the dtype of
 `BeliefModel.start`) it times the step that adds token T to a cache holding T - 1 tokens, and,
 in the same run, the floor: one `torch.bmm` that reads as many bytes as the step's attentions
 read (all cached keys and values of the T tokens, laid out as the cache is). It prints both,
-their ratio, and the fixed part of the step (the step at T = 2, where almost nothing is read).
+their ratio, and the fixed part of the step (the step at T = 2, where almost nothing is read)
+beside its own floor: one matmul that reads as many bytes as the step's weights.
 
 The timed caches are filled with random keys and values (the cost does not depend on them);
 separately, a run of `--check-len` real steps is compared with a float32 `infer` of the same
@@ -102,6 +103,19 @@ def floor_seconds(cache, context: int, device: torch.device, repeats: int) -> tu
     return median_time(lambda: torch.bmm(p, kv), device, repeats), bytes_read
 
 
+def weights_floor_seconds(belief, batch: int, device: torch.device,
+                          repeats: int) -> tuple[float, int]:
+    """Seconds of one matmul of `batch` rows that reads as many float32 bytes as the step's
+    weights (every parameter but the decoders', which a step does not use), and those bytes:
+    the floor of the fixed part, which reads all of them once a step whatever the context."""
+    nbytes = sum(p.numel() * p.element_size() for name, p in belief.named_parameters()
+                 if not name.split(".")[0].endswith("decoder"))
+    width = belief.config.d_model
+    weights = torch.randn(width, nbytes // (4 * width), device=device)
+    rows = torch.randn(batch, width, device=device)
+    return median_time(lambda: torch.mm(rows, weights), device, repeats), nbytes
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--contexts", type=int, nargs="+", default=[2, 1000, 2500, 5000],
@@ -151,8 +165,12 @@ def main() -> None:
             print(f"{graphs:>6} {kv:>8} {batch:>5} {T:>6} {step_s * 1e3:>8.3f} "
                   f"{floor_s * 1e3:>9.3f} {nbytes / 1e6:>8.1f} {step_s / floor_s:>10.2f}")
         if 2 in args.contexts:
+            fixed = results[graphs, batch, kv, 2]
+            floor_s, nbytes = weights_floor_seconds(belief, batch, device, args.repeats)
             print(f"{graphs:>6} {kv:>8} {batch:>5}  fixed part (step at T = 2): "
-                  f"{results[graphs, batch, kv, 2] * 1e3:.3f} ms")
+                  f"{fixed * 1e3:.3f} ms; its floor, the step's {nbytes / 1e6:.1f} MB of "
+                  f"weights read by one matmul: {floor_s * 1e3:.3f} ms "
+                  f"({fixed / floor_s:.2f}x)")
         if args.check_len:
             diff = check(belief, batch, args.check_len, dtype, device, args.state_dim,
                          args.episode)
