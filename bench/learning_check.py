@@ -26,6 +26,8 @@ policy can find it only through the rewards. For each task the script
    ``gru-goal-relabel-agents-frozen`` and ``craft-goal-relabel-agents-frozen`` (the same with
    ``AGENT_DATA``'s collections added: meta-episodes that seed 0 of ``none`` and of
    ``gru-goal-relabel-frozen`` play, ``craft collect --policy RUN``; those runs train first),
+   and ``craft-goal-relabel-agents2-frozen`` (a second round: also the meta-episodes of seed 0
+   of ``craft-goal-relabel-agents-frozen``, the agent that acts on the first round's belief),
 4. scores every run with ``craft evaluate --split test``: the ML1 test variations, goals never
    trained on, mean action, one meta-episode of n_H episodes per variation,
 5. prints, and writes to ``OUT/learning_check.md`` (and ``--doc``), per task and system the
@@ -76,13 +78,17 @@ BELIEFS = {
     # policies that have to find the goal, as the agent given the belief will play them
     "gru-goal-relabel-agents": ("gru", ["--goal-weight", "10", "--relabel"]),
     "craft-goal-relabel-agents": ("craft", ["--goal-weight", "10", "--relabel"]),
+    # a second round, as DAgger's: also what the agent acting on the first round's belief plays
+    "craft-goal-relabel-agents2": ("craft", ["--goal-weight", "10", "--relabel"]),
 }
 RELABEL = 4  # relabelled reward sequences per meta-episode in the relabelled collections
 # belief key -> the systems whose AGENT_SEED runs each play a collection of their own
 # (`craft collect --policy RUN`, relabelled, noised) that the belief also pretrains on; those
-# runs are trained first, and their systems need beliefs without agent data
+# runs are trained first (`depth`), so an agent's own belief may need agents' data too
 AGENT_DATA = {"gru-goal-relabel-agents": ["none", "gru-goal-relabel-frozen"],
-              "craft-goal-relabel-agents": ["none", "gru-goal-relabel-frozen"]}
+              "craft-goal-relabel-agents": ["none", "gru-goal-relabel-frozen"],
+              "craft-goal-relabel-agents2": ["none", "gru-goal-relabel-frozen",
+                                             "craft-goal-relabel-agents-frozen"]}
 AGENT_SEED = 0
 AGENT_NOISE = "0,0.5,1"  # cycled over an agent collection's meta-episodes, on its mean action
 # what the bars say of a belief system beside craft-frozen
@@ -95,7 +101,9 @@ BELIEF_NOTES = {"gru-frozen": "the same recipe", "craft-finetune": "then its onl
                 "gru-goal-relabel-agents-frozen": "pretrained with --goal-weight 10 --relabel, "
                                                   "agents' meta-episodes added",
                 "craft-goal-relabel-agents-frozen": "pretrained with --goal-weight 10 "
-                                                    "--relabel, agents' meta-episodes added"}
+                                                    "--relabel, agents' meta-episodes added",
+                "craft-goal-relabel-agents2-frozen": "the same, its own agent's meta-episodes "
+                                                     "also added"}
 # system -> (`craft finetune` flags, the belief key it starts from or None)
 SYSTEMS = {
     "none": (["--belief", "none"], None),
@@ -119,6 +127,8 @@ SYSTEMS = {
                                        "gru-goal-relabel-agents"),
     "craft-goal-relabel-agents-frozen": (["--belief", "craft", "--belief-mode", "frozen"],
                                          "craft-goal-relabel-agents"),
+    "craft-goal-relabel-agents2-frozen": (["--belief", "craft", "--belief-mode", "frozen"],
+                                          "craft-goal-relabel-agents2"),
 }
 # the noisy oracles: system -> the std of their goal's error
 ORACLE_NOISE = {s: float(flags[-1]) for s, (flags, _) in SYSTEMS.items()
@@ -247,6 +257,28 @@ def bars(task: str, rows: dict[str, list[dict]]) -> list[str]:
     return lines
 
 
+def depth(system: str) -> int:
+    """The rounds of agents' data under a system's belief: 0 for none. An agent collection
+    needs its agent's run finished, so the runs train in stages of increasing depth."""
+    belief = SYSTEMS[system][1]
+    return 1 + max(map(depth, AGENT_DATA[belief])) if belief in AGENT_DATA else 0
+
+
+def stages(systems: list[str], seeds: list[int]) -> list[list[tuple[str, int]]]:
+    """The (system, seed) runs to train, the asked ones and the AGENT_SEED runs of every agent
+    whose collection a belief of theirs pretrains on, grouped by ``depth``."""
+    runs = [(s, seed) for seed in seeds for s in systems]
+    todo = list(runs)
+    while todo:
+        system, _ = todo.pop()
+        for agent in AGENT_DATA.get(SYSTEMS[system][1], []):
+            if (agent, AGENT_SEED) not in runs:
+                runs.append((agent, AGENT_SEED))
+                todo.append((agent, AGENT_SEED))
+    levels = sorted({depth(s) for s, _ in runs})
+    return [[(s, seed) for s, seed in runs if depth(s) == level] for level in levels]
+
+
 def run_dir(out: Path, system: str, seed: int, args) -> Path:
     return out / f"{system}-{args.ppo_preset}-s{seed}"
 
@@ -340,12 +372,7 @@ def main() -> None:
         for seed in args.ppo_seeds:
             for system in args.systems:
                 runs[task, system, seed] = run_dir(out / task, system, seed, args)
-        # first what needs no agent's data (and the agents that data needs), then the rest
-        later = [s for s in args.systems if SYSTEMS[s][1] in AGENT_DATA]
-        agents = {a for s in later for a in AGENT_DATA[SYSTEMS[s][1]]}
-        first = [(s, seed) for seed in args.ppo_seeds for s in args.systems if s not in later]
-        first += [(a, AGENT_SEED) for a in sorted(agents) if (a, AGENT_SEED) not in first]
-        for stage in (first, [(s, seed) for seed in args.ppo_seeds for s in later]):
+        for stage in stages(args.systems, args.ppo_seeds):
             beliefs = prepare(task, out / task, sorted({s for s, _ in stage}), args, log)
             commands = []
             for system, seed in stage:
