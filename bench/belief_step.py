@@ -7,7 +7,8 @@ On the CPU a step at a long context is bound by reading the keys and values its 
 attentions cached. For each context length T and each `--kv-dtype` (the dtype of the cache,
 `BeliefModel.start`) it times the step that adds token T to a cache holding T - 1 tokens, and,
 in the same run, the floor: one `torch.bmm` that reads as many bytes as the step's attentions
-read (all cached keys and values of the T tokens, laid out as the cache is). It prints both,
+read (all cached keys and values of the T tokens, laid out as the cache is; for a bfloat16
+cache the faster of a bfloat16 and a float32 bmm of those bytes). It prints both,
 their ratio, and the fixed part of the step (the step at T = 2, where almost nothing is read)
 beside its own floor: one matmul that reads as many bytes as the step's weights.
 
@@ -91,16 +92,22 @@ def floor_seconds(cache, context: int, device: torch.device, repeats: int) -> tu
     """Seconds of one bmm reading what a step at `context` reads, and those bytes: every
     buffer's first `context` slots as (rows, context, head_dim) matrices, each multiplied by
     a row vector (the pattern of attention's weights times values, the fastest of the bmm
-    layouts that read them on a CPU)."""
+    layouts that read them on a CPU). For a cache narrower than float32 the faster of that
+    bmm and a float32 one reading the same bytes: a CPU without bf16 arithmetic (AVX2) runs a
+    bf16 bmm below its memory's speed, and a floor must be the bytes' cost, not a kernel's."""
     rows, bytes_read, dtype, head = 0, 0, None, 0
     for buf in cache.buffers:
         n, hd = buf.shape[:-2].numel(), buf.shape[-1]  # rows of keys or values, head size
         rows += n
         bytes_read += n * context * hd * buf.element_size()
         dtype, head = buf.dtype, hd
-    kv = torch.randn(rows, context, head, device=device).to(dtype)
-    p = torch.randn(rows, 1, context, device=device).to(dtype)
-    return median_time(lambda: torch.bmm(p, kv), device, repeats), bytes_read
+    seconds = []
+    for floor_dtype in dict.fromkeys([dtype, torch.float32]):
+        slots = -(-bytes_read // (rows * head * floor_dtype.itemsize))  # the same bytes
+        kv = torch.randn(rows, slots, head, device=device).to(floor_dtype)
+        p = torch.randn(rows, 1, slots, device=device).to(floor_dtype)
+        seconds.append(median_time(lambda p=p, kv=kv: torch.bmm(p, kv), device, repeats))
+    return min(seconds), bytes_read
 
 
 def weights_floor_seconds(belief, batch: int, device: torch.device,
