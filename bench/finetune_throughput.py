@@ -194,28 +194,31 @@ def main() -> None:
     frames = args.updates * args.num_envs * args.episodes_per_meta * 500
     print(f"{args.num_envs} envs x {args.episodes_per_meta} episodes x 500 steps, "
           f"{args.updates} timed updates = {frames:,} frames per system (after one warm-up "
-          "update); 2 env processes")
+          "update); 2 env processes", flush=True)
+    rate: dict[str, float] = {}
+
+    def record(name: str, value: float) -> None:
+        """Print each system's rate as soon as it is timed: a run cut short still reports."""
+        rate[name] = value
+        print(f"{name:<14} {value:8,.0f} frames/s", flush=True)
+
     with tempfile.TemporaryDirectory() as tmp:
-        rate = {
-            "none": ours(Path(tmp) / "none", "none", args),
-            "none-2groups": ours(Path(tmp) / "none-2groups", "none", args, step_groups=2),
-            "craft": ours(Path(tmp) / "craft", "craft", args),
-            "craft-fp32": ours(Path(tmp) / "craft-fp32", "craft", args, kv_dtype="float32"),
-            "none+exp": ours(Path(tmp) / "none-exp", "none", args, experience=True),
-        }
+        record("none", ours(Path(tmp) / "none", "none", args))
+        record("none-2groups", ours(Path(tmp) / "none-2groups", "none", args, step_groups=2))
+        record("craft", ours(Path(tmp) / "craft", "craft", args))
+        record("craft-fp32", ours(Path(tmp) / "craft-fp32", "craft", args, kv_dtype="float32"))
+        record("none+exp", ours(Path(tmp) / "none-exp", "none", args, experience=True))
         if args.ray:
-            rate["ray"] = ours(Path(tmp) / "ray", "none", args, backend="ray")
-            rate["ray-2groups"] = ours(Path(tmp) / "ray-2", "none", args, step_groups=2,
-                                       backend="ray")
+            record("ray", ours(Path(tmp) / "ray", "none", args, backend="ray"))
+            record("ray-2groups", ours(Path(tmp) / "ray-2", "none", args, step_groups=2,
+                                       backend="ray"))
             import ray
 
             ray.shutdown()  # its processes would run beside SB3's timing
     sb3_default, sb3_one = sb3(args, None), sb3(args, 1)
-    rate["sb3"] = max(sb3_default, sb3_one)
-    rate["env only"] = env_only(args)
+    record("sb3", max(sb3_default, sb3_one))
+    record("env only", env_only(args))
     b = belief_step_seconds(args)
-    for name, value in rate.items():
-        print(f"{name:<14} {value:8,.0f} frames/s")
     print(f"(sb3 with torch's default {torch.get_num_threads()} threads {sb3_default:,.0f}, "
           f"with 1 thread {sb3_one:,.0f} frames/s)")
     t_none = args.num_envs / rate["none"]
