@@ -102,8 +102,8 @@ BELIEF_NOTES = {"gru-frozen": "the same recipe", "craft-finetune": "then its onl
                                                   "agents' meta-episodes added",
                 "craft-goal-relabel-agents-frozen": "pretrained with --goal-weight 10 "
                                                     "--relabel, agents' meta-episodes added",
-                "craft-goal-relabel-agents2-frozen": "the same, its own agent's meta-episodes "
-                                                     "also added"}
+                "craft-goal-relabel-agents2-frozen": "the same, the first-round CRAFT "
+                                                     "agent's meta-episodes also added"}
 # system -> (`craft finetune` flags, the belief key it starts from or None)
 SYSTEMS = {
     "none": (["--belief", "none"], None),
