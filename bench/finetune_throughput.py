@@ -12,8 +12,8 @@ n_H x 500 steps, 2 environment processes):
                local Ray instance: the environment workers are actors, each step a Ray call
   craft        ``--belief craft --belief-mode frozen`` (the paper's sizes; the cost of a belief
                does not depend on its weights, so a freshly built one stands in), its step
-               cache in bfloat16 (the default)
-  craft-fp32   the same with ``--belief-kv-dtype float32``
+               cache's dtype chosen by ``--belief-kv-dtype auto`` (the default; printed)
+  craft-bf16, craft-fp32  the same with ``--belief-kv-dtype bfloat16`` and ``float32``
   none+exp     ``--belief none`` writing RUN/experience/ as well (what the dataset costs)
   sb3          stable-baselines3's PPO (the same PPO settings and network, VecNormalize for the
                same normalisation, the same truncation bootstrapping) on an adapter of the same
@@ -21,8 +21,9 @@ n_H x 500 steps, 2 environment processes):
   env only     the same MetaVectorEnv stepped with fixed random actions and no learner at all:
                the ceiling of any learner on it, so env-only / sb3 bounds none / sb3
   belief step  the frozen CRAFT belief stepped alone over one meta-episode of the same shape
-               (``BeliefTracker``, bf16 cache, one thread, no environments): its seconds per
-               vector step b bound craft / none by t / (t + b), t = none's seconds per step
+               (``BeliefTracker``, the cache ``auto`` chooses, one thread, no environments):
+               its seconds per vector step b bound craft / none by t / (t + b), t = none's
+               seconds per step
 
 Each system first runs one update that is not timed: it starts the environment processes and
 builds MetaWorld's environments as their tasks are first drawn (a cost that would otherwise fall
@@ -44,7 +45,7 @@ import torch
 
 
 def ours(out: Path, belief: str, args, experience: bool = False,
-         kv_dtype: str = "bfloat16", step_groups: int = 1, backend: str = "local") -> float:
+         kv_dtype: str = "auto", step_groups: int = 1, backend: str = "local") -> float:
     from craft_model import build_belief, save_belief
     from pipelines.rl.finetune import FinetuneConfig, finetune
 
@@ -161,11 +162,12 @@ def env_only(args) -> float:
     return args.updates * args.num_envs * T / seconds
 
 
-def belief_step_seconds(args) -> float:
+def belief_step_seconds(args) -> tuple[float, str]:
     """Seconds per vector step of the frozen CRAFT belief alone over one meta-episode of
-    ``num_envs`` rows (states drawn at random: the cost does not depend on the values)."""
+    ``num_envs`` rows (states drawn at random: the cost does not depend on the values), its
+    cache in the dtype ``auto`` chooses, and that dtype."""
     from craft_model import build_belief
-    from pipelines.rl.rollout import BeliefTracker, torch_threads
+    from pipelines.rl.rollout import BeliefTracker, kv_dtype, kv_dtype_name, torch_threads
 
     T = args.episodes_per_meta * 500
     belief = build_belief("craft", state_dim=39, action_dim=4).eval()
@@ -175,13 +177,14 @@ def belief_step_seconds(args) -> float:
     ends = np.zeros((T, args.num_envs), bool)
     ends[499::500] = True
     no_action = np.zeros((args.num_envs, 4), np.float32)
+    dtype = kv_dtype("auto", belief, args.num_envs, T)
     with torch_threads(1):
-        tracker = BeliefTracker(belief, args.num_envs, torch.device("cpu"), torch.bfloat16)
+        tracker = BeliefTracker(belief, args.num_envs, torch.device("cpu"), dtype)
         start = time.perf_counter()
         for t in range(T):
             tracker.step(states[t])
             tracker.observe(rewards[t], ends[t], no_action)
-        return (time.perf_counter() - start) / T
+        return (time.perf_counter() - start) / T, kv_dtype_name(dtype)
 
 
 def main() -> None:
@@ -206,6 +209,11 @@ def main() -> None:
         record("none", ours(Path(tmp) / "none", "none", args))
         record("none-2groups", ours(Path(tmp) / "none-2groups", "none", args, step_groups=2))
         record("craft", ours(Path(tmp) / "craft", "craft", args))
+        chosen = json.loads((Path(tmp) / "craft" / "config.json").read_text())[
+            "belief_kv_dtype_chosen"]
+        print(f"(craft: --belief-kv-dtype auto chose {chosen})", flush=True)
+        record("craft-bf16", ours(Path(tmp) / "craft-bf16", "craft", args,
+                                  kv_dtype="bfloat16"))
         record("craft-fp32", ours(Path(tmp) / "craft-fp32", "craft", args, kv_dtype="float32"))
         record("none+exp", ours(Path(tmp) / "none-exp", "none", args, experience=True))
         if args.ray:
@@ -218,11 +226,12 @@ def main() -> None:
     sb3_default, sb3_one = sb3(args, None), sb3(args, 1)
     record("sb3", max(sb3_default, sb3_one))
     record("env only", env_only(args))
-    b = belief_step_seconds(args)
+    b, b_dtype = belief_step_seconds(args)
     print(f"(sb3 with torch's default {torch.get_num_threads()} threads {sb3_default:,.0f}, "
           f"with 1 thread {sb3_one:,.0f} frames/s)")
     t_none = args.num_envs / rate["none"]
-    print(f"belief step alone {b * 1e3:.2f} ms per vector step; none {t_none * 1e3:.2f} ms")
+    print(f"belief step alone {b * 1e3:.2f} ms per vector step ({b_dtype} cache); none "
+          f"{t_none * 1e3:.2f} ms")
     print(f"none / sb3      {rate['none'] / rate['sb3']:.2f}  (goal >= 1.2)")
     print(f"env only / sb3  {rate['env only'] / rate['sb3']:.2f}  (no learner on this env "
           "can exceed this / sb3)")
@@ -230,6 +239,7 @@ def main() -> None:
     print(f"craft / none    {rate['craft'] / rate['none']:.2f}  (goal >= 0.75)")
     print(f"t / (t + b)     {t_none / (t_none + b):.2f}  (craft / none if the belief step "
           "cost in the rollout what it costs alone)")
+    print(f"craft-bf16 / none {rate['craft-bf16'] / rate['none']:.2f}  (the bfloat16 cache)")
     print(f"craft-fp32 / none {rate['craft-fp32'] / rate['none']:.2f}  (the float32 cache)")
     print(f"none+exp / none {rate['none+exp'] / rate['none']:.2f}  (the experience dataset)")
     if args.ray:

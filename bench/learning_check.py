@@ -28,6 +28,8 @@ policy can find it only through the rewards. For each task the script
    ``gru-goal-relabel-frozen`` play, ``craft collect --policy RUN``; those runs train first),
    and ``craft-goal-relabel-agents2-frozen`` (a second round: also the meta-episodes of seed 0
    of ``craft-goal-relabel-agents-frozen``, the agent that acts on the first round's belief),
+   and ``craft-goal-relabel-agents-finetune`` (the first round's belief, then its online ELBO
+   on the agent's own meta-episodes, 2 updates per PPO update at ``lr=1e-4``),
 4. scores every run with ``craft evaluate --split test``: the ML1 test variations, goals never
    trained on, mean action, one meta-episode of n_H episodes per variation,
 5. prints, and writes to ``OUT/learning_check.md`` (and ``--doc``), per task and system the
@@ -103,7 +105,9 @@ BELIEF_NOTES = {"gru-frozen": "the same recipe", "craft-finetune": "then its onl
                 "craft-goal-relabel-agents-frozen": "pretrained with --goal-weight 10 "
                                                     "--relabel, agents' meta-episodes added",
                 "craft-goal-relabel-agents2-frozen": "the same, the first-round CRAFT "
-                                                     "agent's meta-episodes also added"}
+                                                     "agent's meta-episodes also added",
+                "craft-goal-relabel-agents-finetune": "the agents' belief, then 2 online ELBO "
+                                                      "updates per PPO update"}
 # system -> (`craft finetune` flags, the belief key it starts from or None)
 SYSTEMS = {
     "none": (["--belief", "none"], None),
@@ -129,6 +133,12 @@ SYSTEMS = {
                                          "craft-goal-relabel-agents"),
     "craft-goal-relabel-agents2-frozen": (["--belief", "craft", "--belief-mode", "frozen"],
                                           "craft-goal-relabel-agents2"),
+    # the first round's belief, then its online ELBO on the agent's own meta-episodes (goal
+    # supervised, as pretrained): 2 ELBO updates per PPO update at the recipe's step size, not
+    # the paper's 10 at 1e-3, which would add about 16 s of one core to each of 208 updates
+    "craft-goal-relabel-agents-finetune": (["--belief", "craft", "--belief-mode", "finetune",
+                                            "--elbo", "updates=2", "--elbo", "lr=1e-4"],
+                                           "craft-goal-relabel-agents"),
 }
 # the noisy oracles: system -> the std of their goal's error
 ORACLE_NOISE = {s: float(flags[-1]) for s, (flags, _) in SYSTEMS.items()
@@ -386,7 +396,8 @@ def main() -> None:
                     "--benchmark", task, "--frames", args.frames, "--num-envs", args.num_envs,
                     *shape, "--workers", 1, "--seed", seed, "--checkpoint-every", 10,
                     "--ppo", f"preset={args.ppo_preset}", "--quiet",
-                    *(["--no-experience"] if system != "craft-finetune" else []),
+                    # a belief that learns online rebuilds its buffer from RUN/experience
+                    *([] if "finetune" in flags else ["--no-experience"]),
                     *(["--resume"] if (run / "checkpoints" / "last").exists() else [])])
             run_all(commands, args.jobs, log)
         run_all([["evaluate", run, "--out", run / "eval-test", "--split", "test",

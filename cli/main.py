@@ -64,8 +64,9 @@ RewardKey = Annotated[str, typer.Option(help="Column holding the reward.")]
 # finetune, evaluate (pretrain's adds torchrun; export-mcap's runs only the belief, on cpu)
 Device = Annotated[str, typer.Option(help="auto, cpu or cuda[:N].")]
 BeliefKvDtype = Annotated[str, typer.Option(
-    help="bfloat16 or float32: the keys and values the belief step caches (bfloat16 about "
-         "halves a CRAFT step's cost on long contexts).")]
+    help="auto, bfloat16 or float32: the keys and values the belief step caches. auto times "
+         "a CRAFT step with both here and takes the faster (bfloat16 on CUDA); give one for "
+         "the same numbers on every machine.")]
 # The defaults stay in the signatures, as literals: taking them from the config dataclasses
 # would import the pipelines (torch, MetaWorld: seconds) before every command, --help included.
 # tests/test_cli_defaults.py holds each equal to its dataclass field's.
@@ -322,7 +323,7 @@ def finetune(
     ray_address: RayAddress = None,
     seed: Annotated[int, typer.Option()] = 0,
     device: Device = "auto",
-    belief_kv_dtype: BeliefKvDtype = "bfloat16",
+    belief_kv_dtype: BeliefKvDtype = "auto",
     eval_every: Annotated[int, typer.Option(
         help="Updates between evaluations on train and test tasks (0: none).")] = 0,
     eval_variations: Annotated[int, typer.Option(
@@ -460,7 +461,7 @@ def evaluate(
     backend: EnvBackend = "local",
     ray_address: RayAddress = None,
     device: Device = "auto",
-    belief_kv_dtype: BeliefKvDtype = "bfloat16",
+    belief_kv_dtype: BeliefKvDtype = "auto",
     wandb: UseWandb = False,
     config: Annotated[Path | None, typer.Option(help=CONFIG_HELP.format("evaluate"))] = None,
     quiet: Quiet = False,

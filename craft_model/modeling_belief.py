@@ -31,6 +31,8 @@ where r_t is the reward of the action that led to s_t (ignored where is_first_fr
 
 from __future__ import annotations
 
+import statistics
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -136,6 +138,9 @@ class BeliefModel(nn.Module):
     # output t has seen the arrival rewards rho_0..rho_{t - reward_lag}: 1 for CRAFT and the
     # GRU (rho_t is output t's target), 0 for VariBAD (its token at s_t carries r_t)
     reward_lag = 1
+    # whether a step reads cached keys and values, stored in `start`'s kv_dtype (attention
+    # models); a recurrent model's state stays in the model's dtype whatever it is given
+    caches_keys_values = False
     reward_decoder_class: type[nn.Module] = RewardDecoder
     state_decoder_class: type[nn.Module] = StateDecoder
 
@@ -326,6 +331,43 @@ class BeliefModel(nn.Module):
         if batch_size <= 0:
             raise ValueError(f"batch_size must be positive, got {batch_size}")
         return self._new_cache(batch_size, kv_dtype)
+
+    @torch.no_grad()
+    def time_step(self, batch_size: int, position: int, kv_dtype: torch.dtype | None = None,
+                  repeats: int = 5) -> float:
+        """Seconds of one `step` of `batch_size` rows at `position` of their contexts (the
+        median of `repeats`, after one untimed), on the model's device and the caller's
+        threads: what a step costs there, e.g. to choose a `kv_dtype` (`caches_keys_values`).
+
+        The cache is a fresh one whose rows are set at `position` with zeros in every slot:
+        the step does a real step's work on numbers that mean nothing.
+
+        >>> belief.time_step(4, 2_500, torch.bfloat16)
+        0.0042
+        """
+        if not 0 <= position < self.config.max_context_len:
+            raise ValueError(f"position must be in 0..{self.config.max_context_len - 1} "
+                             f"(max_context_len), got {position}")
+        if repeats <= 0:
+            raise ValueError(f"repeats must be positive, got {repeats}")
+        cache = self.start(batch_size, kv_dtype)
+        weight = self.state_mean
+        state = weight.new_zeros(batch_size, self.config.state_dim)
+        reward = weight.new_zeros(batch_size)
+        reset = torch.zeros(batch_size, dtype=torch.bool, device=weight.device)
+        action = weight.new_zeros(batch_size, self.config.action_dim) if self.uses_actions \
+            else None
+        seconds = []
+        for _ in range(repeats + 1):
+            cache.lengths.fill_(position)  # a step advances it
+            if weight.is_cuda:
+                torch.cuda.synchronize(weight.device)
+            tick = time.perf_counter()
+            self.step(cache, state, reward, reset, action)
+            if weight.is_cuda:
+                torch.cuda.synchronize(weight.device)
+            seconds.append(time.perf_counter() - tick)
+        return statistics.median(seconds[1:])
 
     @torch.no_grad()
     def step(self, cache: BeliefCache, state: Tensor, arrival_reward: Tensor, reset: Tensor,

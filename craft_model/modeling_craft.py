@@ -301,6 +301,7 @@ class CraftBelief(BeliefModel):
     """CRAFT belief model ("craft"; "craft-sd" with `decode_state=True`)."""
 
     config_class = CraftConfig
+    caches_keys_values = True
     # How an aligned step (every row at one position) runs on a GPU: "auto" replays one CUDA
     # graph per bucket of positions (GRAPH_BUCKET), "off" runs it op by op. "buckets" runs the
     # graphs' bucketed code without capturing it, on any device: how a CPU tests that path.

@@ -200,3 +200,20 @@ def test_craft_cuda_graph_step_equals_infer():
     assert len(cache.graphs) == 2  # positions 0-511 and 512-599: one graph per bucket
     assert (mu_s - mu).abs().max() < 1e-4
     assert (std_s - std).abs().max() < 1e-4
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_time_step_times_a_step_at_the_position_and_checks_it(name):
+    belief = tiny(name)
+    assert 0 < belief.time_step(3, 50, torch.bfloat16, repeats=2) < 5
+    # timing leaves the model as it was: a real context still steps to infer's numbers
+    states, rho, resets, actions = meta_episode(2, 20, seed=3)
+    mu, std = belief.infer(states, rho, resets, actions if belief.uses_actions else None)
+    mu_s, std_s = run_steps(belief, belief.start(2), states, rho, resets, actions)
+    torch.testing.assert_close(mu_s, mu, atol=1e-5, rtol=0)
+    limit = belief.config.max_context_len
+    with pytest.raises(ValueError, match="max_context_len"):
+        belief.time_step(1, limit)
+    with pytest.raises(ValueError, match="repeats"):
+        belief.time_step(1, 5, repeats=0)
+    assert belief.caches_keys_values == name.startswith("craft")

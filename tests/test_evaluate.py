@@ -179,6 +179,9 @@ def test_a_finetuned_run_is_evaluated_from_its_directory(tiny_run, tmp_path):
     assert (config["benchmark"], config["episodes_per_meta"], config["max_steps"]) == (
         "reach-v3", 2, 12)
     assert config["checkpoint"] == "step-0000001" and config["trained_frames"] == 48
+    # --belief-kv-dtype auto: what it chose, timed here
+    assert config["belief_kv_dtype"] == "auto"
+    assert config["belief_kv_dtype_chosen"] in ("bfloat16", "float32")
     assert report["timing"]["frames"] == 2 * 2 * 12
     assert "`" + str(tiny_run) + "`" in (tmp_path / "report" / "report.md").read_text()
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -14,7 +15,13 @@ from safetensors.torch import load_file
 from craft_data.benchmarks import load_benchmark
 from craft_data.vector_env import MetaVectorEnv
 from craft_model import build_belief, load_belief, save_belief
-from pipelines.rl.finetune import FinetuneConfig, build_agent, config_from, finetune
+from pipelines.rl.finetune import (
+    FinetuneConfig,
+    build_agent,
+    cache_dtype,
+    config_from,
+    finetune,
+)
 from pipelines.rl.ppo import PPOConfig, ReturnScaler, ppo_step
 from pipelines.rl.rollout import PolicyActor, play
 
@@ -132,6 +139,27 @@ def test_frozen_belief_stays_bit_identical(tmp_path):
                             frames=96, resume=True, **TINY))
     assert [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()] == lines
     assert collection_status(run / "experience").complete
+
+
+def test_auto_kv_dtype_is_timed_at_the_start_and_kept_on_resume(tmp_path):
+    init = save_belief(tiny_belief(), tmp_path / "pretrained")
+    config = FinetuneConfig(out=tmp_path / "run", belief="craft", belief_init=str(init),
+                            belief_mode="frozen", frames=48, experience=False, **TINY)
+    assert config.belief_kv_dtype == "auto"
+    run = finetune(config)
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["belief_kv_dtype_chosen"] in ("bfloat16", "float32")
+    # as if the run had started on a machine where the other dtype was the faster
+    other = {"bfloat16": "float32", "float32": "bfloat16"}[saved["belief_kv_dtype_chosen"]]
+    (run / "config.json").write_text(json.dumps({**saved, "belief_kv_dtype_chosen": other}))
+    belief = load_belief(init)
+    resumed = replace(config, resume=True)
+    assert cache_dtype(resumed, belief, resumed=True) is getattr(torch, other)
+    # a dtype given on resume is used as given; a new run is timed again
+    assert cache_dtype(replace(resumed, belief_kv_dtype="float32"), belief, True) is torch.float32
+    assert cache_dtype(config, belief, resumed=False) in (torch.bfloat16, torch.float32)
+    assert cache_dtype(replace(config, belief="none", belief_init=None, belief_mode="scratch"),
+                       None, resumed=False) is None
 
 
 def read_metrics(run):

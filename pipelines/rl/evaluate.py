@@ -60,6 +60,7 @@ from pipelines.rl.rollout import (
     RandomActor,
     ScriptedActor,
     kv_dtype,
+    kv_dtype_name,
     torch_threads,
 )
 from pipelines.rl.scoring import play_all, summarize, task_keys
@@ -89,7 +90,8 @@ class EvaluateConfig:
     backend: str = "local"  # environment workers: local processes, or ray actors
     ray_address: str | None = None  # ray: auto, HOST:PORT, or None (a local instance)
     device: str = "auto"
-    belief_kv_dtype: str = "bfloat16"  # the belief step's cache: bfloat16 or float32
+    # the belief step's cache: bfloat16, float32, or auto (the faster here, timed first)
+    belief_kv_dtype: str = "auto"
     official: bool = False
     official_scale: OfficialScale = field(default_factory=OfficialScale)
     wandb: bool = False  # also log the report's figures to Weights & Biases
@@ -254,8 +256,10 @@ def make_actor(config: EvaluateConfig, device: torch.device) -> Actor:
         return ScriptedActor()
     if config.agent == "random":
         return RandomActor()
-    return PolicyActor(*load_policy(config.run, device), device,
-                       kv_dtype(config.belief_kv_dtype))
+    agent, belief = load_policy(config.run, device)
+    return PolicyActor(agent, belief, device,
+                       kv_dtype(config.belief_kv_dtype, belief, config.num_envs,
+                                config.episodes_per_meta * config.max_steps))
 
 
 def load_tasks(config: EvaluateConfig) -> list[TaskVariations]:
@@ -283,7 +287,8 @@ def evaluate(config: EvaluateConfig) -> dict:
                          backend=config.backend, ray_address=config.ray_address) as venv:
         # REPORT_DIR only once the environments run: one that cannot start leaves nothing
         out.mkdir(parents=True, exist_ok=True)
-        write_json(out / "config.json", {**config.to_json(), "device": str(device),
+        chosen = {"belief_kv_dtype_chosen": kv_dtype_name(getattr(actor, "kv_dtype", None))}
+        write_json(out / "config.json", {**config.to_json(), "device": str(device), **chosen,
                                          "tasks": task_keys(tasks)})
         with FrameProgress(frames, 0, config.episodes_per_meta, config.show_progress,
                            "evaluate") as bar, torch_threads(1):
@@ -291,7 +296,8 @@ def evaluate(config: EvaluateConfig) -> dict:
                                config.step_groups)
     wall = time.perf_counter() - tick
     report = summarize(results)
-    report["config"] = {**config.to_json(), "device": str(device), **checkpoint_info(config)}
+    report["config"] = {**config.to_json(), "device": str(device), **chosen,
+                        **checkpoint_info(config)}
     report["timing"] = {"frames": frames, "wall_s": wall, "frames_per_s": frames / wall}
     if held_out is not None:
         report["held_out"] = held_out

@@ -19,6 +19,7 @@ own ELBO (``finetune`` and ``scratch`` modes), on meta-episodes sampled from a F
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from collections.abc import Mapping
@@ -56,7 +57,14 @@ from pipelines.rl.belief_updates import (
 from pipelines.rl.checkpoints import Learner, restore_checkpoint, save_checkpoint
 from pipelines.rl.experience import Experience, rebuild_buffer
 from pipelines.rl.ppo import PPO_PRESETS, PPOConfig, ReturnScaler, ppo_step
-from pipelines.rl.rollout import PolicyActor, Rollout, kv_dtype, play, torch_threads
+from pipelines.rl.rollout import (
+    PolicyActor,
+    Rollout,
+    kv_dtype,
+    kv_dtype_name,
+    play,
+    torch_threads,
+)
 from pipelines.rl.scoring import evaluate_policy
 from pipelines.run_dir import (
     MetricsLog,
@@ -93,7 +101,9 @@ class FinetuneConfig:
     ray_address: str | None = None  # ray: auto, HOST:PORT, or None (a local instance)
     seed: int = 0  # environments, policy sampling, minibatches, ELBO draws
     device: str = "auto"
-    belief_kv_dtype: str = "bfloat16"  # the rollouts' belief step cache: bfloat16 or float32
+    # the rollouts' belief step cache: bfloat16, float32, or auto (the faster here, timed at
+    # the run's start and kept on --resume)
+    belief_kv_dtype: str = "auto"
     eval_every: int = 0  # updates between evaluations on train and test tasks; 0: none
     eval_variations: int = 2  # evaluated variations of each train and test task
     checkpoint_every: int = 5  # updates between checkpoints (and at the end)
@@ -305,8 +315,24 @@ def record_training(config: FinetuneConfig, belief: BeliefModel | None,
                           "craft finetune --eval-every")
 
 
+def cache_dtype(config: FinetuneConfig, belief: BeliefModel | None,
+                resumed: bool) -> torch.dtype | None:
+    """The belief step's cache dtype of the run's rollouts and evaluations. ``auto`` is timed
+    once, when the run starts (``kv_dtype``); a resumed run keeps what it chose then
+    (config.json's ``belief_kv_dtype_chosen``), so that a run's numbers do not change dtype
+    where it moved to another machine."""
+    if resumed and config.belief_kv_dtype == "auto":
+        chosen = json.loads((config.out / "config.json").read_text()).get(
+            "belief_kv_dtype_chosen")
+        if chosen is not None:
+            return kv_dtype(chosen)
+    return kv_dtype(config.belief_kv_dtype, belief, config.num_envs,
+                    config.episodes_per_meta * config.max_steps)
+
+
 def evaluate_agent(config: FinetuneConfig, eval_envs: dict[str, MetaVectorEnv],
-                   agent: ActorCritic, belief: BeliefModel | None, device: torch.device) -> dict:
+                   agent: ActorCritic, belief: BeliefModel | None, device: torch.device,
+                   dtype: torch.dtype | None) -> dict:
     """``craft evaluate``'s evaluation on :func:`evaluation_tasks`: one meta-episode per
     variation, mean action, nothing learned; the same variations and resets every time, so that
     the curves compare checkpoints, not draws. Keys ``eval_{train,test}_{metric}``."""
@@ -319,7 +345,7 @@ def evaluate_agent(config: FinetuneConfig, eval_envs: dict[str, MetaVectorEnv],
             seed=config.seed + 10_000, backend=config.backend, ray_address=config.ray_address)
     summary = evaluate_policy(eval_envs["all"], tasks, agent, belief, device,
                               config.eval_variations, config.seed + 10_000,
-                              kv_dtype(config.belief_kv_dtype), config.step_groups)
+                              dtype, config.step_groups)
     return {f"eval_{split}_{k}": v for split, stats in summary.items()
             for k, v in stats.items() if k != "tasks"}
 
@@ -356,6 +382,7 @@ def finetune(config: FinetuneConfig) -> Path:
                                config.max_steps,
                                with_goals=belief is not None and belief.goal_decoder is not None
                                ) if config.learns_belief else None
+    dtype = cache_dtype(config, belief, resumed)  # timed before the environments start
 
     venv = make_vector_env(tasks, num_envs=config.num_envs, workers=config.env_workers,
                            episodes_per_meta=config.episodes_per_meta,
@@ -373,6 +400,7 @@ def finetune(config: FinetuneConfig) -> Path:
                 "env_workers": config.env_workers,
                 "policy_config": asdict(agent.config),
                 "belief_config": None if belief is None else asdict(belief.config),
+                "belief_kv_dtype_chosen": kv_dtype_name(dtype),
                 "tasks": [t.name for t in tasks], "held_out": held_out})
         if learner.update >= config.updates:  # resumed a finished run: nothing to do
             return run
@@ -381,7 +409,7 @@ def finetune(config: FinetuneConfig) -> Path:
                       if config.experience else None)
         if buffer is not None:
             rebuild_buffer(buffer, run, learner.experience_meta_episodes, with_actions)
-        _train(config, run, learner, venv, eval_envs, buffer, experience, device)
+        _train(config, run, learner, venv, eval_envs, buffer, experience, device, dtype)
     finally:
         venv.close()
         for env in eval_envs.values():
@@ -391,13 +419,14 @@ def finetune(config: FinetuneConfig) -> Path:
 
 def _train(config: FinetuneConfig, run: Path, learner: Learner, venv: MetaVectorEnv,
            eval_envs: dict[str, MetaVectorEnv], buffer: MetaEpisodeBuffer | None,
-           experience: Experience | None, device: torch.device) -> None:
+           experience: Experience | None, device: torch.device,
+           dtype: torch.dtype | None) -> None:
     start = learner.update
     log = MetricsLog(run / "metrics.jsonl", resume_step=start if config.resume else None)
     tb = open_tracker(run, config.wandb, purge_step=start if config.resume else None)
     belief, agent = learner.belief, learner.agent
     checkpoint_s = 0.0  # the last checkpoint's seconds, counted in the row after it
-    actor = PolicyActor(agent, belief, device, kv_dtype(config.belief_kv_dtype), sample=True)
+    actor = PolicyActor(agent, belief, device, dtype, sample=True)
     with FrameProgress(config.updates * config.frames_per_update, learner.frames,
                        config.episodes_per_meta * config.num_envs, config.show_progress,
                        "finetune") as bar:
@@ -435,7 +464,8 @@ def _train(config: FinetuneConfig, run: Path, learner: Learner, venv: MetaVector
             io_s = time.perf_counter() - tick
             final = update == config.updates
             if config.eval_every and (update % config.eval_every == 0 or final):
-                record.update(evaluate_agent(config, eval_envs, agent, belief, device))
+                record.update(evaluate_agent(config, eval_envs, agent, belief, device,
+                                             dtype))
 
             seconds = rollout_s + elbo_s + ppo_s + io_s + checkpoint_s
             record.update(stats)

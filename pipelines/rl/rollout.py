@@ -43,17 +43,52 @@ from craft_model.modeling_policy import ActorCritic
 # dtypes of the keys and values a belief step caches in rollouts (craft_model's
 # BeliefModel.start): bfloat16 reads half the bytes of float32 per step on long contexts, its
 # beliefs within about 2e-2 of float32's on a trained model (bench/belief_step.py and
-# bench/belief_kv_quant.py measure both)
-KV_DTYPES = ("bfloat16", "float32")
+# bench/belief_kv_quant.py measure both). Which is faster depends on the CPU: a bfloat16 step
+# ran 1.7x faster than float32 on some hosts and 2x slower on another (AVX2, no bf16
+# arithmetic), so "auto" times both where the run runs.
+KV_DTYPES = ("auto", "bfloat16", "float32")
+# "auto" keeps bfloat16 unless float32 is faster by more than this share: within it the two
+# are level, and bfloat16 holds the cache in half the memory
+KV_TIE = 0.05
 # the numpy stream a noisy oracle's goal errors come from, beside a seed (RandomActor's is 1)
 GOAL_NOISE_STREAM = 3
 
 
-def kv_dtype(name: str) -> torch.dtype:
-    """The torch dtype of ``--belief-kv-dtype`` ``name``; a ValueError for any other name."""
+def kv_dtype(name: str, belief: BeliefModel | None = None, rows: int = 1,
+             tokens: int = 2) -> torch.dtype | None:
+    """The torch dtype of ``--belief-kv-dtype`` ``name`` for ``belief.start``; a ValueError
+    for any other name.
+
+    ``auto``: bfloat16 on CUDA; on a CPU the faster of bfloat16 and float32 for ``belief``'s
+    step of ``rows`` rows in the middle of a ``tokens``-token context (the mean cost of a
+    meta-episode of that length), timed here on one thread as rollouts run it (under a
+    second for 5,000 tokens); None (the model's dtype) without a belief that caches keys and
+    values, where there is nothing to choose.
+
+        dtype = kv_dtype("auto", belief, rows=4, tokens=600)
+    """
     if name not in KV_DTYPES:
         raise ValueError(f"unknown --belief-kv-dtype {name!r}; valid: {', '.join(KV_DTYPES)}")
-    return getattr(torch, name)
+    if name != "auto":
+        return getattr(torch, name)
+    if belief is None or not belief.caches_keys_values:
+        return None
+    if belief.state_mean.is_cuda:
+        return torch.bfloat16
+    position = min(tokens, belief.config.max_context_len) // 2
+    with torch_threads(1):
+        # in turn, so that a change of the machine's load meets both
+        seconds = {dtype: [] for dtype in (torch.bfloat16, torch.float32)}
+        for _ in range(3):
+            for dtype, times in seconds.items():
+                times.append(belief.time_step(rows, position, dtype))
+    bf16, fp32 = (min(times) for times in seconds.values())
+    return torch.float32 if fp32 < (1 - KV_TIE) * bf16 else torch.bfloat16
+
+
+def kv_dtype_name(dtype: torch.dtype | None) -> str | None:
+    """What a run records of the cache dtype it used (None: the model's own)."""
+    return None if dtype is None else str(dtype).removeprefix("torch.")
 
 
 @contextlib.contextmanager
