@@ -92,6 +92,10 @@ AGENT_DATA = {"gru-goal-relabel-agents": ["none", "gru-goal-relabel-frozen"],
               "craft-goal-relabel-agents2": ["none", "gru-goal-relabel-frozen",
                                              "craft-goal-relabel-agents-frozen"]}
 AGENT_SEED = 0
+# the belief step's cache of every training run and evaluation, pinned so that the tables
+# compare runs from hosts where `auto` would choose differently (and the runs from before
+# `auto`, all bfloat16); `craft collect --policy RUN` steps its belief in float32
+KV_DTYPE = ["--belief-kv-dtype", "bfloat16"]
 AGENT_NOISE = "0,0.5,1"  # cycled over an agent collection's meta-episodes, on its mean action
 # what the bars say of a belief system beside craft-frozen
 BELIEF_NOTES = {"gru-frozen": "the same recipe", "craft-finetune": "then its online ELBO",
@@ -395,14 +399,14 @@ def main() -> None:
                     *(["--belief-init", beliefs[belief]] if belief else []),
                     "--benchmark", task, "--frames", args.frames, "--num-envs", args.num_envs,
                     *shape, "--workers", 1, "--seed", seed, "--checkpoint-every", 10,
-                    "--ppo", f"preset={args.ppo_preset}", "--quiet",
+                    "--ppo", f"preset={args.ppo_preset}", "--quiet", *KV_DTYPE,
                     # a belief that learns online rebuilds its buffer from RUN/experience
                     *([] if "finetune" in flags else ["--no-experience"]),
                     *(["--resume"] if (run / "checkpoints" / "last").exists() else [])])
             run_all(commands, args.jobs, log)
         run_all([["evaluate", run, "--out", run / "eval-test", "--split", "test",
                   "--variations", args.eval_variations, "--workers", 1, "--num-envs", 10,
-                  "--quiet"]
+                  "--quiet", *KV_DTYPE]
                  for (t, _, _), run in runs.items()
                  if t == task and not (run / "eval-test" / "report.json").exists()],
                 args.jobs, log)
