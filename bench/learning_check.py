@@ -28,8 +28,9 @@ policy can find it only through the rewards. For each task the script
    ``gru-goal-relabel-frozen`` play, ``craft collect --policy RUN``; those runs train first),
    and ``craft-goal-relabel-agents2-frozen`` (a second round: also the meta-episodes of seed 0
    of ``craft-goal-relabel-agents-frozen``, the agent that acts on the first round's belief),
-   and ``craft-goal-relabel-agents-finetune`` (the first round's belief, then its online ELBO
-   on the agent's own meta-episodes, 2 updates per PPO update at ``lr=1e-4``),
+   and ``craft-goal-relabel-finetune`` and ``craft-goal-relabel-agents-finetune`` (the
+   relabelled belief and the first round's, then their online ELBO on the agent's own
+   meta-episodes, 2 updates per PPO update at ``lr=1e-4``: ``ONLINE_ELBO``),
 4. scores every run with ``craft evaluate --split test``: the ML1 test variations, goals never
    trained on, mean action, one meta-episode of n_H episodes per variation,
 5. prints, and writes to ``OUT/learning_check.md`` (and ``--doc``), per task and system the
@@ -110,8 +111,13 @@ BELIEF_NOTES = {"gru-frozen": "the same recipe", "craft-finetune": "then its onl
                                                     "--relabel, agents' meta-episodes added",
                 "craft-goal-relabel-agents2-frozen": "the same, the first-round CRAFT "
                                                      "agent's meta-episodes also added",
+                "craft-goal-relabel-finetune": "pretrained with --goal-weight 10 --relabel, "
+                                               "then 2 online ELBO updates per PPO update",
                 "craft-goal-relabel-agents-finetune": "the agents' belief, then 2 online ELBO "
                                                       "updates per PPO update"}
+# the finetuned goal-recipe beliefs' online ELBO: 2 updates per PPO update at the recipe's step
+# size, not the paper's 10 at 1e-3, which would add about 16 s of one core to each of 208 updates
+ONLINE_ELBO = ["--elbo", "updates=2", "--elbo", "lr=1e-4"]
 # system -> (`craft finetune` flags, the belief key it starts from or None)
 SYSTEMS = {
     "none": (["--belief", "none"], None),
@@ -137,12 +143,12 @@ SYSTEMS = {
                                          "craft-goal-relabel-agents"),
     "craft-goal-relabel-agents2-frozen": (["--belief", "craft", "--belief-mode", "frozen"],
                                           "craft-goal-relabel-agents2"),
-    # the first round's belief, then its online ELBO on the agent's own meta-episodes (goal
-    # supervised, as pretrained): 2 ELBO updates per PPO update at the recipe's step size, not
-    # the paper's 10 at 1e-3, which would add about 16 s of one core to each of 208 updates
+    # the pretrained belief, then its online ELBO on the agent's own meta-episodes (goal
+    # supervised, as pretrained; ONLINE_ELBO)
+    "craft-goal-relabel-finetune": (["--belief", "craft", "--belief-mode", "finetune",
+                                     *ONLINE_ELBO], "craft-goal-relabel"),
     "craft-goal-relabel-agents-finetune": (["--belief", "craft", "--belief-mode", "finetune",
-                                            "--elbo", "updates=2", "--elbo", "lr=1e-4"],
-                                           "craft-goal-relabel-agents"),
+                                            *ONLINE_ELBO], "craft-goal-relabel-agents"),
 }
 # the noisy oracles: system -> the std of their goal's error
 ORACLE_NOISE = {s: float(flags[-1]) for s, (flags, _) in SYSTEMS.items()
