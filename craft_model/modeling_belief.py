@@ -342,8 +342,7 @@ class BeliefModel(nn.Module):
         The cache is a fresh one whose rows are set at `position` with zeros in every slot:
         the step does a real step's work on numbers that mean nothing.
 
-        >>> belief.time_step(4, 2_500, torch.bfloat16)
-        0.0042
+            seconds = belief.time_step(4, 2_500, torch.bfloat16)
         """
         if not 0 <= position < self.config.max_context_len:
             raise ValueError(f"position must be in 0..{self.config.max_context_len - 1} "
