@@ -176,6 +176,9 @@ def test_tiny_run_writes_everything_and_a_killed_run_resumes_exactly(tmp_path):
             "--benchmark", "reach-v3", "--num-envs", "2", "--episodes-per-meta", "2",
             "--max-steps", "12", "--workers", "1", "--checkpoint-every", "1", "--quiet",
             "--elbo", "updates=2", "--elbo", "batch_size=2",
+            # two separate runs compared to the bit: `auto` may time its way to another dtype
+            # in each where the two are level
+            "--belief-kv-dtype", "float32",
             *[f"--model={k}={v}" for k, v in tiny_sizes("craft").items()]]
     whole = tmp_path / "whole"
     assert invoke_craft("finetune", "--out", whole, *args).exit_code == 0
