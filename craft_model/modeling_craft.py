@@ -16,10 +16,12 @@ import operator
 import warnings
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from craft_model.cached_attention import CachedAttention
 from craft_model.configuration_craft import CraftConfig
 from craft_model.modeling_belief import BeliefCache, BeliefModel
 
@@ -158,10 +160,11 @@ class CrossAttentionBlock(AttentionBlock):
 
 @dataclass
 class CraftCache(BeliefCache):
-    """Keys and values of every attention layer, one buffer per block: `self_kv[i]` (2, B, 2,
-    n_heads, capacity, head_dim) holds self-attention block i's keys and values (third axis) of
-    the state and reward streams (first axis); `cross_kv[i]` (2, B, n_heads, capacity,
-    head_dim) those of cross-attention block i. Row b holds its context at slots
+    """Keys and values of every attention layer, one buffer per block: `self_kv[i]` (2, B,
+    n_heads, 2, capacity, head_dim) holds self-attention block i's keys and values (fourth
+    axis) of the state and reward streams (first axis); `cross_kv[i]` (B, n_heads, 2,
+    capacity, head_dim) those of cross-attention block i. Each head's keys and values sit
+    together, as `CachedAttention` reads them. Row b holds its context at slots
     0..lengths[b]-1; slots beyond are stale and masked. Capacity starts at 256 and doubles (or
     `CraftBelief.reserve`), up to max_context_len; a step writes its token in place and attends
     to a slice of the buffers, so it copies no cache."""
@@ -169,10 +172,12 @@ class CraftCache(BeliefCache):
     self_kv: list[Tensor]
     cross_kv: list[Tensor]
     # (keys, values) views of each buffer as SDPA reads them, (rows, n_heads, capacity,
-    # head_dim), and the step's embedding input (2, B, width) with views of its state and
-    # reward parts: made once, not per step
+    # head_dim); on a CPU each buffer's fused attention; and the step's embedding input
+    # (2, B, width) with views of its state and reward parts: made once, not per step
     self_views: list[tuple[Tensor, Tensor]] = field(default_factory=list)
     cross_views: list[tuple[Tensor, Tensor]] = field(default_factory=list)
+    self_attend: list[CachedAttention] = field(default_factory=list)
+    cross_attend: list[CachedAttention] = field(default_factory=list)
     inputs: tuple[Tensor, Tensor, Tensor] | None = None
     # on a GPU, the bucketed step's CUDA graphs (bucket -> graph, its output) and what they
     # were captured for (packed weights, capacity, memory pool)
@@ -274,7 +279,10 @@ class _At:
     (B, H, hd), `rot_s` for the stacked streams), how many slots each attention reads and
     its masks (None: all of them), and how the token is written: at slot `n` of every row
     (an int), at slots `pos` of rows `rows` (rows at different positions), or at the slot
-    held by the device tensor `pos` of shape (1,) (no host value: a CUDA graph's replay)."""
+    held by the device tensor `pos` of shape (1,) (no host value: a CUDA graph's replay).
+    `self_lengths` and `cross_lengths` are the slots each row of the self-attention (2B rows:
+    both streams) and the cross-attention (B) reads, for `CachedAttention` (an int: every
+    row the same); None where the masks must be used (a bucketed step)."""
 
     rot: Tensor
     rot_s: Tensor
@@ -285,14 +293,17 @@ class _At:
     n: int | None
     rows: Tensor | None
     pos: Tensor | None
+    self_lengths: np.ndarray | int | None
+    cross_lengths: np.ndarray | int | None
 
-    def write(self, buf: Tensor, kv: Tensor) -> None:
-        """buf (..., B, ..., capacity, hd), its rows on axis 1 <- kv (..., B, ..., hd)."""
+    def write(self, buf: Tensor, kv: Tensor, rows_axis: int) -> None:
+        """buf (..., capacity, hd), its rows on axis `rows_axis` <- kv (..., hd), the same
+        axes without the capacity."""
         if self.n is not None:
             buf[..., self.n, :] = kv
         elif self.rows is not None:
-            rows_first = buf.movedim(1, 0).movedim(-2, 1)  # (B, capacity, ...)
-            rows_first[self.rows, self.pos] = kv.movedim(1, 0).to(buf.dtype)
+            rows_first = buf.movedim(rows_axis, 0).movedim(-2, 1)  # (B, capacity, ...)
+            rows_first[self.rows, self.pos] = kv.movedim(rows_axis, 0).to(buf.dtype)
         else:
             buf.index_copy_(buf.dim() - 2, self.pos, kv.unsqueeze(-2).to(buf.dtype))
 
@@ -306,6 +317,10 @@ class CraftBelief(BeliefModel):
     # graph per bucket of positions (GRAPH_BUCKET), "off" runs it op by op. "buckets" runs the
     # graphs' bucketed code without capturing it, on any device: how a CPU tests that path.
     step_graphs = "auto"
+    # How a step attends over its cache: "auto" with `CachedAttention` on a CPU (one fused
+    # pass, bfloat16 read as float32) and SDPA on a GPU; "sdpa" with SDPA everywhere, the
+    # reference `bench/belief_step.py` times it against.
+    step_attention = "auto"
 
     def __init__(self, config: CraftConfig):
         super().__init__(config)
@@ -363,9 +378,9 @@ class CraftBelief(BeliefModel):
         weight = self.head.weight
         cache = CraftCache(
             lengths=torch.zeros(batch_size, dtype=torch.long, device=weight.device),
-            self_kv=[weight.new_zeros((2, batch_size, 2, H, C, hd), dtype=kv_dtype)
+            self_kv=[weight.new_zeros((2, batch_size, H, 2, C, hd), dtype=kv_dtype)
                      for _ in range(cfg.n_blocks)],
-            cross_kv=[weight.new_zeros((2, batch_size, H, C, hd), dtype=kv_dtype)
+            cross_kv=[weight.new_zeros((batch_size, H, 2, C, hd), dtype=kv_dtype)
                       for _ in range(cfg.n_blocks)],
         )
         inputs = weight.new_zeros(2, batch_size, max(cfg.state_dim, 2))
@@ -378,10 +393,14 @@ class CraftBelief(BeliefModel):
     @staticmethod
     def _make_views(cache: CraftCache) -> None:
         # view, not reshape: a copy would not see the step's in-place writes
-        _, B, _, H, C, hd = cache.self_kv[0].shape
-        cache.self_views = [(buf[:, :, 0].view(2 * B, H, C, hd), buf[:, :, 1].view(2 * B, H, C, hd))
-                            for buf in cache.self_kv]
-        cache.cross_views = [(buf[0], buf[1]) for buf in cache.cross_kv]
+        _, B, H, _, C, hd = cache.self_kv[0].shape
+        cache.self_views = [(buf[:, :, :, 0].view(2 * B, H, C, hd),
+                             buf[:, :, :, 1].view(2 * B, H, C, hd)) for buf in cache.self_kv]
+        cache.cross_views = [(buf[:, :, 0], buf[:, :, 1]) for buf in cache.cross_kv]
+        if cache.self_kv[0].device.type == "cpu":
+            cache.self_attend = [CachedAttention(buf.view(2 * B, H, 2, C, hd))
+                                 for buf in cache.self_kv]
+            cache.cross_attend = [CachedAttention(buf) for buf in cache.cross_kv]
 
     def reserve(self, cache: CraftCache, tokens: int) -> None:
         """Make room for `tokens` per row at once (at most max_context_len), so that no later
@@ -484,7 +503,8 @@ class CraftBelief(BeliefModel):
         pos = cache.lengths
         if aligned:
             rot = P.rot[n_max]  # (hd/2,): the same for every row and head
-            at = _At(rot, rot, n_max + 1, n_max, None, None, n_max, None, None)
+            at = _At(rot, rot, n_max + 1, n_max, None, None, n_max, None, None,
+                     self_lengths=n_max + 1, cross_lengths=n_max)
         else:
             rot = P.rot[pos][:, None]  # (B, 1, hd/2): over heads
             slots = torch.arange(n_max + 1, device=pos.device)
@@ -494,9 +514,13 @@ class CraftBelief(BeliefModel):
             # finite, the caller replaces their output by the prior
             cross[:, 0] |= pos == 0
             rows = torch.arange(pos.shape[0], device=pos.device)
+            # the fused attention's lengths (CPU only: a GPU reads the masks, with no sync)
+            lengths = pos.numpy() if pos.device.type == "cpu" else None
             # rot[:, None]: also over the stacked query/key axis
             at = _At(rot, rot[:, None], n_max + 1, n_max, self_mask, cross[:, None, None],
-                     None, rows, pos)
+                     None, rows, pos,
+                     self_lengths=None if lengths is None else np.tile(lengths + 1, 2),
+                     cross_lengths=None if lengths is None else np.maximum(lengths, 1))
         if n_max == 0:
             # every row is at its context's first token: the caller uses the prior, but the
             # token's keys and values are cached
@@ -549,7 +573,19 @@ class CraftBelief(BeliefModel):
         cross = (slots < n) | (slots == 0)
         rot = P.rot.index_select(0, n)  # (1, hd/2)
         return _At(rot, rot, bucket, bucket, (slots <= n)[None, None, None],
-                   cross[None, None, None], None, None, n)
+                   cross[None, None, None], None, None, n, None, None)
+
+    def _attend(self, q: Tensor, keys: Tensor, values: Tensor,
+                fused: CachedAttention | None, length: int, mask: Tensor | None,
+                lengths: np.ndarray | int | None) -> Tensor:
+        """One query per row and head, q (R, H, hd), over the cache's first `length` slots
+        (keys and values (R, H, capacity, hd); `fused` their buffer's fused attention, None
+        off the CPU), `mask` or `lengths` saying which of them each row reads -> (R, H, hd)."""
+        if fused is not None and lengths is not None and self.step_attention == "auto":
+            return fused(q, lengths)
+        a = F.scaled_dot_product_attention(q.to(keys.dtype).unsqueeze(2), keys[:, :, :length],
+                                           values[:, :, :length], attn_mask=mask)
+        return a.squeeze(2)
 
     def _forward_step(self, cache: CraftCache, P: _StepWeights, at: _At,
                       cross_attend: bool = True) -> Tensor:
@@ -565,11 +601,10 @@ class CraftBelief(BeliefModel):
             buf, (keys, values) = cache.self_kv[i], cache.self_views[i]
             y = torch.baddbmm(P.qkv[i][1], F.layer_norm(x, (d,), eps=eps), P.qkv[i][0])
             _rotate_(y[..., :2 * d].view(2, B, 2, H, hd), at.rot_s)  # queries and keys
-            at.write(buf, y[..., d:].view(2, B, 2, H, hd))
-            q = y[..., :d].to(buf.dtype).reshape(2 * B, H, 1, hd)
-            a = F.scaled_dot_product_attention(q, keys[:, :, :at.self_len],
-                                               values[:, :, :at.self_len],
-                                               attn_mask=at.self_mask)
+            at.write(buf, y[..., d:].view(2, B, 2, H, hd).transpose(2, 3), rows_axis=1)
+            a = self._attend(y[..., :d].view(2 * B, H, hd), keys, values,
+                             cache.self_attend[i] if cache.self_attend else None,
+                             at.self_len, at.self_mask, at.self_lengths)  # (2B, H, hd)
             x = x + torch.baddbmm(P.proj[i][1], a.reshape(2, B, d).to(x.dtype), P.proj[i][0])
             w1, b1, w2, b2 = P.ffn[i]
             g = F.gelu(torch.baddbmm(b1, F.layer_norm(x, (d,), eps=eps), w1))
@@ -583,7 +618,7 @@ class CraftBelief(BeliefModel):
                 kv = torch.mm(memory, P.cross_kv[i]).view(B, 2, H, hd).transpose(0, 1)
                 if cfg.cross_rope:
                     _rotate_(kv[0], at.rot)
-                at.write(cache.cross_kv[i], kv)
+                at.write(cache.cross_kv[i], kv.permute(1, 2, 0, 3), rows_axis=0)
         else:
             qkv = torch.baddbmm(P.cross_qkv[1],
                                 torch.cat([F.layer_norm(u[:1], (d,), eps=eps), u]),
@@ -596,12 +631,12 @@ class CraftBelief(BeliefModel):
                 kv = kv.view(2, B, H, hd)
                 if i > 0 and cfg.cross_rope:
                     _rotate_(kv[0], at.rot)
-                at.write(cache.cross_kv[i], kv)
+                at.write(cache.cross_kv[i], kv.permute(1, 2, 0, 3), rows_axis=0)
         if not cross_attend:
             return u[0]
         h = u[0]
         for i in range(cfg.n_blocks):
-            buf, (keys, values) = cache.cross_kv[i], cache.cross_views[i]
+            keys, values = cache.cross_views[i]
             if i == 0 and q0 is not None:
                 q = q0
             else:
@@ -609,9 +644,9 @@ class CraftBelief(BeliefModel):
                                 P.cross_q[i][0])
                 if cfg.cross_rope:
                     _rotate_(q.view(B, H, hd), at.rot)
-            a = F.scaled_dot_product_attention(
-                q.to(buf.dtype).view(B, H, 1, hd), keys[:, :, :at.cross_len],
-                values[:, :, :at.cross_len], attn_mask=at.cross_mask)
+            a = self._attend(q.view(B, H, hd), keys, values,
+                             cache.cross_attend[i] if cache.cross_attend else None,
+                             at.cross_len, at.cross_mask, at.cross_lengths)  # (B, H, hd)
             h = h + torch.addmm(P.cross_proj[i][1], a.reshape(B, d).to(h.dtype),
                                 P.cross_proj[i][0])
             w1, b1, w2, b2 = P.cross_ffn[i]
