@@ -40,9 +40,10 @@ def test_auto_takes_the_faster_timed_in_the_middle_of_the_context():
     assert [d for *_, d in calls[:2]] == [torch.bfloat16, torch.float32] and len(calls) == 6
     fast_bf16 = timed_as(craft(), {torch.bfloat16: 1e-3, torch.float32: 2e-3}, [])
     assert kv_dtype("auto", fast_bf16, rows=4, tokens=600) is torch.bfloat16
-    # level within KV_TIE: bfloat16, half the memory
-    level = timed_as(craft(), {torch.bfloat16: 1.02e-3, torch.float32: 1e-3}, [])
-    assert kv_dtype("auto", level, rows=4, tokens=600) is torch.bfloat16
+    # level within KV_TIE (a timing's noise between two starts): bfloat16, half the memory
+    for bf16 in (1.02e-3, 1.2e-3):
+        level = timed_as(craft(), {torch.bfloat16: bf16, torch.float32: 1e-3}, [])
+        assert kv_dtype("auto", level, rows=4, tokens=600) is torch.bfloat16
 
 
 def test_auto_times_a_real_step_and_has_nothing_to_choose_without_a_cache():

@@ -43,13 +43,15 @@ from craft_model.modeling_policy import ActorCritic
 # dtypes of the keys and values a belief step caches in rollouts (craft_model's
 # BeliefModel.start): bfloat16 reads half the bytes of float32 per step on long contexts, its
 # beliefs within about 2e-2 of float32's on a trained model (bench/belief_step.py and
-# bench/belief_kv_quant.py measure both). Which is faster depends on the CPU: a bfloat16 step
-# ran 1.7x faster than float32 on some hosts and 2x slower on another (AVX2, no bf16
-# arithmetic), so "auto" times both where the run runs.
+# bench/belief_kv_quant.py measure both). Which is faster depends on the machine's attention
+# kernel: CRAFT's fused CPU attention reads bfloat16 at half float32's cost, where PyTorch's
+# SDPA ran 2-7x slower in bfloat16 on an AVX2 host; "auto" times both where the run runs.
 KV_DTYPES = ("auto", "bfloat16", "float32")
-# "auto" keeps bfloat16 unless float32 is faster by more than this share: within it the two
-# are level, and bfloat16 holds the cache in half the memory
-KV_TIE = 0.05
+# "auto" keeps bfloat16 unless float32 is faster by more than this share: a margin wide enough
+# that two starts on one machine, where the dtypes are level (short contexts, small models),
+# do not choose differently by the timing's noise, and narrow against a slow bfloat16 kernel
+# (2x and more); bfloat16 holds the cache in half the memory
+KV_TIE = 0.25
 # the numpy stream a noisy oracle's goal errors come from, beside a seed (RandomActor's is 1)
 GOAL_NOISE_STREAM = 3
 
