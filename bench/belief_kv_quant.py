@@ -11,8 +11,9 @@ emulated exactly by rounding each newly written slot of a float32 cache in place
 attention then reads what an int8 cache dequantised in float32 would give).
 
 Speed, at the paper's sizes: what the step's attentions read at `--context` tokens, bf16 SDPA
-against the int8 alternatives that eager PyTorch offers on a CPU (it has no attention kernel
-that reads int8): dequantising the slice to bf16 and running SDPA, or scores and weighted sum
+and the step's own fused CPU kernel (`craft_model.cached_attention`, which reads bf16) against
+the int8 alternatives that eager PyTorch offers on a CPU (it has no attention kernel that reads
+int8): dequantising the slice to bf16 and running SDPA, or scores and weighted sum
 as matmuls in float32 after dequantising. Each is timed on the same data, one thread.
 """
 
@@ -26,6 +27,7 @@ import torch
 import torch.nn.functional as F
 
 from craft_model import arrival_rewards, build_belief
+from craft_model.cached_attention import CachedAttention
 
 
 def synthetic(batch: int, T: int, episode: int, g: torch.Generator):
@@ -114,6 +116,11 @@ def speed(context: int) -> None:
     def sdpa_bf16():
         F.scaled_dot_product_attention(qb[:, None], kb[:, None], vb[:, None])
 
+    fused = CachedAttention(torch.stack([kb, vb], 1)[:, None].contiguous())  # (rows, 1, 2, T, hd)
+
+    def fused_bf16():
+        fused(q, context)
+
     def dequant_sdpa():
         F.scaled_dot_product_attention(qb[:, None], (k8.to(torch.bfloat16) * ksb)[:, None],
                                        (v8.to(torch.bfloat16) * vsb)[:, None])
@@ -128,6 +135,8 @@ def speed(context: int) -> None:
     print(f"attention reads at context {context} (batch 4, 3 attentions, one thread):")
     print(f"  bf16 cache, SDPA                    {median_ms(sdpa_bf16):8.2f} ms  "
           f"({mb['bf16']:.1f} MB)")
+    print(f"  bf16 cache, the step's fused kernel {median_ms(fused_bf16):8.2f} ms  "
+          f"({mb['bf16']:.1f} MB; craft_model.cached_attention)")
     print(f"  int8 cache, dequantise to bf16+SDPA {median_ms(dequant_sdpa):8.2f} ms  "
           f"({mb['int8']:.1f} MB)")
     print(f"  int8 cache, float32 matmuls         {median_ms(int8_matmuls):8.2f} ms")

@@ -95,7 +95,9 @@ AGENT_DATA = {"gru-goal-relabel-agents": ["none", "gru-goal-relabel-frozen"],
 AGENT_SEED = 0
 # the belief step's cache of every training run and evaluation, pinned so that the tables
 # compare runs from hosts where `auto` would choose differently (and the runs from before
-# `auto`, all bfloat16); `craft collect --policy RUN` steps its belief in float32
+# `auto`, all bfloat16); `craft collect --policy RUN` steps its belief in float32. Since the
+# fused CPU attention a bfloat16 step keeps its query in float32 (beliefs about 2e-3 nearer
+# float32's): a run or evaluation made before and one made after are not bit-identical
 KV_DTYPE = ["--belief-kv-dtype", "bfloat16"]
 AGENT_NOISE = "0,0.5,1"  # cycled over an agent collection's meta-episodes, on its mean action
 # what the bars say of a belief system beside craft-frozen
