@@ -21,6 +21,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 import torch
+from numba import types
+from numba.extending import overload
 from torch import Tensor
 
 # reassociation lets LLVM vectorise the dot products and sums; no "nnan"/"ninf": the scores
@@ -55,55 +57,38 @@ def _exp_shifted_(scores, length, top, bits):  # pragma: no cover (compiled)
     return total
 
 
+def _as_float32(row, bits, widened):  # pragma: no cover (numba's overload below)
+    """A cache row (hd,) as float32: the row itself, or its bfloat16 bits widened into
+    `widened`, the float32 view of `bits`."""
+
+
+@overload(_as_float32, inline="always")
+def _as_float32_for(row, bits, widened):  # pragma: no cover (compiled)
+    if row.dtype == types.uint16:
+        def widen(row, bits, widened):
+            for j in range(row.shape[0]):
+                bits[j] = np.uint32(row[j]) << 16  # bfloat16 is float32's upper half
+            return widened
+        return widen
+    return lambda row, bits, widened: row
+
+
 @numba.njit(fastmath=_FAST, nogil=True, cache=True)
-def _attend_bfloat16(q, kv, lengths, heads, scale, out):  # pragma: no cover (compiled)
-    # q (N, hd) float32, kv (N, 2, C, hd) uint16 (the bits of bfloat16), lengths (N // heads,)
+def _attend(q, kv, lengths, heads, scale, out):  # pragma: no cover (compiled)
+    # q (N, hd) float32, kv (N, 2, C, hd) float32 or uint16 (the bits of bfloat16), lengths
+    # (N // heads,), out (N, hd) float32; compiled once per kv dtype
     n_rows, hd = q.shape
     scores = np.empty(kv.shape[2], np.float32)
     exp_bits = np.empty(kv.shape[2], np.int32)
     bits = np.empty(hd, np.uint32)
-    row_f32 = bits.view(np.float32)
+    widened = bits.view(np.float32)
     acc = np.empty(hd, np.float32)
     for n in range(n_rows):
         length = lengths[n // heads]
         qn, keys, values = q[n], kv[n, 0], kv[n, 1]
         top = np.float32(-3.0e38)
         for t in range(length):
-            key = keys[t]
-            for j in range(hd):
-                bits[j] = np.uint32(key[j]) << 16
-            s = np.float32(0.0)
-            for j in range(hd):
-                s += qn[j] * row_f32[j]
-            s *= scale
-            scores[t] = s
-            top = max(top, s)
-        total = _exp_shifted_(scores, length, top, exp_bits)
-        acc[:] = 0.0
-        for t in range(length):
-            p, value = scores[t], values[t]
-            for j in range(hd):
-                bits[j] = np.uint32(value[j]) << 16
-            for j in range(hd):
-                acc[j] += p * row_f32[j]
-        inv = np.float32(1.0) / total if length > 0 else np.float32(0.0)
-        for j in range(hd):
-            out[n, j] = acc[j] * inv
-
-
-@numba.njit(fastmath=_FAST, nogil=True, cache=True)
-def _attend_float32(q, kv, lengths, heads, scale, out):  # pragma: no cover (compiled)
-    # the same as _attend_bfloat16 on a float32 cache
-    n_rows, hd = q.shape
-    scores = np.empty(kv.shape[2], np.float32)
-    exp_bits = np.empty(kv.shape[2], np.int32)
-    acc = np.empty(hd, np.float32)
-    for n in range(n_rows):
-        length = lengths[n // heads]
-        qn, keys, values = q[n], kv[n, 0], kv[n, 1]
-        top = np.float32(-3.0e38)
-        for t in range(length):
-            key = keys[t]
+            key = _as_float32(keys[t], bits, widened)
             s = np.float32(0.0)
             for j in range(hd):
                 s += qn[j] * key[j]
@@ -113,7 +98,7 @@ def _attend_float32(q, kv, lengths, heads, scale, out):  # pragma: no cover (com
         total = _exp_shifted_(scores, length, top, exp_bits)
         acc[:] = 0.0
         for t in range(length):
-            p, value = scores[t], values[t]
+            p, value = scores[t], _as_float32(values[t], bits, widened)
             for j in range(hd):
                 acc[j] += p * value[j]
         inv = np.float32(1.0) / total if length > 0 else np.float32(0.0)
@@ -148,7 +133,6 @@ class CachedAttention:
         self.shape, self.capacity = (rows, heads, hd), capacity
         bits = kv.view(torch.uint16) if kv.dtype == torch.bfloat16 else kv
         self._kv = bits.numpy().reshape(rows * heads, 2, capacity, hd)
-        self._kernel = _attend_bfloat16 if kv.dtype == torch.bfloat16 else _attend_float32
         self._scale = np.float32(hd ** -0.5 if scale is None else scale)
         self._q, self._out = torch.empty(rows, heads, hd), torch.empty(rows, heads, hd)
         self._lengths = np.empty(rows, np.int64)
@@ -171,5 +155,5 @@ class CachedAttention:
             raise ValueError(f"lengths must be in 0..{self.capacity} (the buffer's slots), "
                              f"got {lengths}")
         self._q.copy_(q)
-        self._kernel(*self._args)
+        _attend(*self._args)
         return self._out
