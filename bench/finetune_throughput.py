@@ -61,13 +61,15 @@ def ours(out: Path, belief: str, args, experience: bool = False,
         mode = "frozen"
     steps = args.num_envs * args.episodes_per_meta * 500
     CraftBelief.step_attention = attention  # the run's belief is loaded in this process
-    run = finetune(FinetuneConfig(
-        out=out, belief=belief, belief_init=init, belief_mode=mode, benchmark="ML10",
-        frames=(args.updates + 1) * steps, num_envs=args.num_envs,
-        episodes_per_meta=args.episodes_per_meta, workers=2, experience=experience,
-        belief_kv_dtype=kv_dtype, step_groups=step_groups, backend=backend,
-        checkpoint_every=args.updates, show_progress=False))
-    CraftBelief.step_attention = "auto"
+    try:
+        run = finetune(FinetuneConfig(
+            out=out, belief=belief, belief_init=init, belief_mode=mode, benchmark="ML10",
+            frames=(args.updates + 1) * steps, num_envs=args.num_envs,
+            episodes_per_meta=args.episodes_per_meta, workers=2, experience=experience,
+            belief_kv_dtype=kv_dtype, step_groups=step_groups, backend=backend,
+            checkpoint_every=args.updates, show_progress=False))
+    finally:
+        CraftBelief.step_attention = "auto"
     records = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     timed = records[1:]  # the first update warms up
     seconds = sum(r["rollout_s"] + r["elbo_s"] + r["ppo_s"] + r["io_s"] + r["checkpoint_s"]

@@ -64,7 +64,7 @@ def kv_dtype(name: str, belief: BeliefModel | None = None, rows: int = 1,
     ``auto``: bfloat16 on CUDA; on a CPU the faster of bfloat16 and float32 for ``belief``'s
     step of ``rows`` rows in the middle of a ``tokens``-token context (the mean cost of a
     meta-episode of that length), timed here on one thread as rollouts run it (600 tokens
-    took 0.2 s, 5,000 tokens 1.5 s on a 2-core host); None (the model's dtype) without a
+    took 0.15 s, 5,000 tokens 0.4 s on a 2-core host); None (the model's dtype) without a
     belief that caches keys and values, where there is nothing to choose.
 
         dtype = kv_dtype("auto", belief, rows=4, tokens=600)
