@@ -1,7 +1,7 @@
 """Cost of one incremental CRAFT belief `step` against the memory floor of reading its cache.
 
     python bench/belief_step.py [--contexts 2 1000 2500 5000] [--batch 4] [--threads 1]
-                                [--kv-dtype bfloat16 float32] [--attention auto sdpa]
+                                [--kv-dtype bfloat16 float32] [--kernel auto ops]
                                 [--device cuda --step-graphs auto off]
 
 On the CPU a step at a long context is bound by reading the keys and values its three
@@ -16,9 +16,9 @@ beside its own floor: one matmul that reads as many bytes as the step's weights.
 The timed caches are filled with random keys and values (the cost does not depend on them);
 separately, a run of `--check-len` real steps is compared with a float32 `infer` of the same
 frames, and its largest difference printed, so that every figure is of a step that computes the
-right numbers. `--attention auto sdpa` times the step's attentions as it runs them
-(`CraftBelief.step_attention`: on a CPU the fused `cached_attention`) and as PyTorch's
-`scaled_dot_product_attention`, in the same run. On a GPU, `--step-graphs auto off` times the
+right numbers. `--kernel auto ops` times the step as it runs (`CraftBelief.step_kernel`: on
+a CPU one compiled kernel, `craft_model.fused_step`) and op by op in PyTorch (its attentions
+`scaled_dot_product_attention`), in the same run. On a GPU, `--step-graphs auto off` times the
 step replayed as CUDA graphs (one per bucket of positions) and op by op. Default model sizes
 are the paper's (d 256, 1 block, 4 heads, FFN 512).
 """
@@ -139,9 +139,8 @@ def main() -> None:
                         help="steps compared with a float32 infer (0: no check)")
     parser.add_argument("--kv-dtype", nargs="+", default=["bfloat16", "float32"],
                         choices=["float32", "bfloat16"], help="dtype of the step's cache")
-    parser.add_argument("--attention", nargs="+", default=["auto", "sdpa"],
-                        choices=["auto", "sdpa"],
-                        help="CraftBelief.step_attention: on a CPU auto is the fused kernel")
+    parser.add_argument("--kernel", nargs="+", default=["auto", "ops"], choices=["auto", "ops"],
+                        help="CraftBelief.step_kernel: on a CPU auto is the fused step")
     parser.add_argument("--step-graphs", nargs="+", default=["auto"], choices=["auto", "off"],
                         help="CraftBelief.step_graphs: on a GPU, auto replays CUDA graphs")
     parser.add_argument("--threads", type=int, default=1,
@@ -155,13 +154,13 @@ def main() -> None:
                           max_context_len=max(*args.contexts, 10_000)).to(device).eval()
     print(f"craft step, device {device}, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads")
-    print(f"{'attention':>9} {'graphs':>6} {'kv':>8} {'batch':>5} {'T':>6} {'step ms':>8} "
+    print(f"{'kernel':>6} {'graphs':>6} {'kv':>8} {'batch':>5} {'T':>6} {'step ms':>8} "
           f"{'floor ms':>9} {'MB read':>8} {'step/floor':>10}")
     results = {}
-    for attention, graphs, batch, kv in itertools.product(args.attention, args.step_graphs,
-                                                          args.batch, args.kv_dtype):
-        belief.step_attention, belief.step_graphs = attention, graphs
-        tag = f"{attention:>9} {graphs:>6} {kv:>8} {batch:>5}"
+    for kernel, graphs, batch, kv in itertools.product(args.kernel, args.step_graphs,
+                                                       args.batch, args.kv_dtype):
+        belief.step_kernel, belief.step_graphs = kernel, graphs
+        tag = f"{kernel:>6} {graphs:>6} {kv:>8} {batch:>5}"
         dtype = getattr(torch, kv)
         for T in args.contexts:
             cache = filled_cache(belief, batch, T - 1, dtype)
@@ -176,11 +175,11 @@ def main() -> None:
 
             step_s = median_time(step, device, args.repeats, rewind)
             floor_s, nbytes = floor_seconds(cache, T, device, args.repeats)
-            results[attention, graphs, batch, kv, T] = step_s
+            results[kernel, graphs, batch, kv, T] = step_s
             print(f"{tag} {T:>6} {step_s * 1e3:>8.3f} {floor_s * 1e3:>9.3f} "
                   f"{nbytes / 1e6:>8.1f} {step_s / floor_s:>10.2f}")
         if 2 in args.contexts:
-            fixed = results[attention, graphs, batch, kv, 2]
+            fixed = results[kernel, graphs, batch, kv, 2]
             floor_s, nbytes = weights_floor_seconds(belief, batch, device, args.repeats)
             print(f"{tag}  fixed part (step at T = 2): "
                   f"{fixed * 1e3:.3f} ms; its floor, the step's {nbytes / 1e6:.1f} MB of "

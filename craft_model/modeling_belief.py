@@ -380,14 +380,8 @@ class BeliefModel(nn.Module):
         frame. Returns mu, std (B,L), the numbers `infer` gives at this position (the prior at
         a context's first frame). Costs O(context) per row.
         """
+        self._check_step(cache, state, arrival_reward, reset)
         B = cache.batch_size
-        if state.dim() != 2 or tuple(state.shape) != (B, self.config.state_dim):
-            raise ValueError(
-                f"state must be (B, S) = {(B, self.config.state_dim)}, got {tuple(state.shape)}"
-            )
-        for name, t in (("arrival_reward", arrival_reward), ("reset", reset)):
-            if tuple(t.shape) != (B,):
-                raise ValueError(f"{name} must be (B,) = ({B},), got {tuple(t.shape)}")
         # one host sync per step, shared by all layers
         n_min, n_max = torch.stack(torch.aminmax(cache.lengths)).tolist()
         self._check_context_len(n_max + 1)
@@ -409,6 +403,17 @@ class BeliefModel(nn.Module):
         cache.lengths += 1
         mu, logvar = stats.chunk(2, dim=-1)
         return mu, torch.exp(0.5 * logvar)
+
+    def _check_step(self, cache: BeliefCache, state: Tensor, arrival_reward: Tensor,
+                    reset: Tensor) -> None:
+        B = cache.batch_size
+        if state.dim() != 2 or tuple(state.shape) != (B, self.config.state_dim):
+            raise ValueError(
+                f"state must be (B, S) = {(B, self.config.state_dim)}, got {tuple(state.shape)}"
+            )
+        for name, t in (("arrival_reward", arrival_reward), ("reset", reset)):
+            if tuple(t.shape) != (B,):
+                raise ValueError(f"{name} must be (B,) = ({B},), got {tuple(t.shape)}")
 
     def clear(self, cache: BeliefCache, mask: Tensor) -> None:
         """Start a new context (a new meta-episode) in the rows where mask (B,) is True."""

@@ -16,13 +16,12 @@ import operator
 import warnings
 from dataclasses import dataclass, field
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from craft_model.cached_attention import CachedAttention
 from craft_model.configuration_craft import CraftConfig
+from craft_model.fused_step import FusedStep, FusedWeights, fused_weights
 from craft_model.modeling_belief import BeliefCache, BeliefModel
 
 CACHE_CHUNK = 256  # first cache capacity; it doubles when full
@@ -160,24 +159,24 @@ class CrossAttentionBlock(AttentionBlock):
 
 @dataclass
 class CraftCache(BeliefCache):
-    """Keys and values of every attention layer, one buffer per block: `self_kv[i]` (2, B,
-    n_heads, 2, capacity, head_dim) holds self-attention block i's keys and values (fourth
-    axis) of the state and reward streams (first axis); `cross_kv[i]` (B, n_heads, 2,
-    capacity, head_dim) those of cross-attention block i. Each head's keys and values sit
-    together, as `CachedAttention` reads them. Row b holds its context at slots
+    """Keys and values of every attention layer, one buffer per kind of attention, its
+    blocks on the first axis: `self_kv` (n_blocks, 2, B, n_heads, 2, capacity, head_dim)
+    holds the self-attention blocks' keys and values (fifth axis) of the state and reward
+    streams (second axis); `cross_kv` (n_blocks, B, n_heads, 2, capacity, head_dim) those of
+    the cross-attention blocks. Each head's keys and values sit
+    together, as the CPU's fused step reads them. Row b holds its context at slots
     0..lengths[b]-1; slots beyond are stale and masked. Capacity starts at 256 and doubles (or
     `CraftBelief.reserve`), up to max_context_len; a step writes its token in place and attends
     to a slice of the buffers, so it copies no cache."""
 
-    self_kv: list[Tensor]
-    cross_kv: list[Tensor]
+    self_kv: Tensor
+    cross_kv: Tensor
     # (keys, values) views of each buffer as SDPA reads them, (rows, n_heads, capacity,
-    # head_dim); on a CPU each buffer's fused attention; and the step's embedding input
+    # head_dim); on a CPU the fused step over the buffers; and the step's embedding input
     # (2, B, width) with views of its state and reward parts: made once, not per step
     self_views: list[tuple[Tensor, Tensor]] = field(default_factory=list)
     cross_views: list[tuple[Tensor, Tensor]] = field(default_factory=list)
-    self_attend: list[CachedAttention] = field(default_factory=list)
-    cross_attend: list[CachedAttention] = field(default_factory=list)
+    fused: FusedStep | None = None
     inputs: tuple[Tensor, Tensor, Tensor] | None = None
     # on a GPU, the bucketed step's CUDA graphs (bucket -> graph, its output) and what they
     # were captured for (packed weights, capacity, memory pool)
@@ -191,7 +190,7 @@ class CraftCache(BeliefCache):
 
     @property
     def capacity(self) -> int:
-        return self.self_kv[0].shape[-2]
+        return self.self_kv.shape[-2]
 
 
 _VERSION = operator.attrgetter("_version")
@@ -257,6 +256,7 @@ class _StepWeights:
     cross_ffn: list[tuple[Tensor, Tensor, Tensor, Tensor]]
     head: tuple[Tensor, Tensor]  # ln_belief and psi: (d, 2L), (2L,)
     rot: Tensor  # (max_context_len, head_dim / 2) complex: e^(i position theta_j)
+    fused: FusedWeights | None = None  # on a CPU: the same weights as the fused step reads them
 
 
 def _pairs_adjacent(head_dim: int, n_heads: int, device: torch.device) -> Tensor:
@@ -279,10 +279,7 @@ class _At:
     (B, H, hd), `rot_s` for the stacked streams), how many slots each attention reads and
     its masks (None: all of them), and how the token is written: at slot `n` of every row
     (an int), at slots `pos` of rows `rows` (rows at different positions), or at the slot
-    held by the device tensor `pos` of shape (1,) (no host value: a CUDA graph's replay).
-    `self_lengths` and `cross_lengths` are the slots each row of the self-attention (2B rows:
-    both streams) and the cross-attention (B) reads, for `CachedAttention` (an int: every
-    row the same); None where the masks must be used (a bucketed step)."""
+    held by the device tensor `pos` of shape (1,) (no host value: a CUDA graph's replay)."""
 
     rot: Tensor
     rot_s: Tensor
@@ -293,8 +290,6 @@ class _At:
     n: int | None
     rows: Tensor | None
     pos: Tensor | None
-    self_lengths: np.ndarray | int | None
-    cross_lengths: np.ndarray | int | None
 
     def write(self, buf: Tensor, kv: Tensor, rows_axis: int) -> None:
         """buf (..., capacity, hd), its rows on axis `rows_axis` <- kv (..., hd), the same
@@ -317,10 +312,11 @@ class CraftBelief(BeliefModel):
     # graph per bucket of positions (GRAPH_BUCKET), "off" runs it op by op. "buckets" runs the
     # graphs' bucketed code without capturing it, on any device: how a CPU tests that path.
     step_graphs = "auto"
-    # How a step attends over its cache: "auto" with `CachedAttention` on a CPU (one fused
-    # pass, bfloat16 read as float32) and SDPA on a GPU; "sdpa" with SDPA everywhere, the
-    # reference `bench/belief_step.py` times it against.
-    step_attention = "auto"
+    # How a step runs: "auto" on a CPU as one compiled kernel (`craft_model.fused_step`:
+    # its attentions one pass over the cache, bfloat16 read as float32), on a GPU op by op
+    # (or as CUDA graphs, `step_graphs`); "ops" op by op everywhere, with SDPA: the reference
+    # the tests hold the kernel to and `bench/belief_step.py` times it against.
+    step_kernel = "auto"
 
     def __init__(self, config: CraftConfig):
         super().__init__(config)
@@ -378,10 +374,10 @@ class CraftBelief(BeliefModel):
         weight = self.head.weight
         cache = CraftCache(
             lengths=torch.zeros(batch_size, dtype=torch.long, device=weight.device),
-            self_kv=[weight.new_zeros((2, batch_size, H, 2, C, hd), dtype=kv_dtype)
-                     for _ in range(cfg.n_blocks)],
-            cross_kv=[weight.new_zeros((batch_size, H, 2, C, hd), dtype=kv_dtype)
-                      for _ in range(cfg.n_blocks)],
+            self_kv=weight.new_zeros((cfg.n_blocks, 2, batch_size, H, 2, C, hd),
+                                     dtype=kv_dtype),
+            cross_kv=weight.new_zeros((cfg.n_blocks, batch_size, H, 2, C, hd),
+                                      dtype=kv_dtype),
         )
         inputs = weight.new_zeros(2, batch_size, max(cfg.state_dim, 2))
         cache.inputs = (inputs, inputs[0, :, :cfg.state_dim], inputs[1, :, :2])
@@ -390,17 +386,16 @@ class CraftBelief(BeliefModel):
         self.__dict__.pop("_packed", None)
         return cache
 
-    @staticmethod
-    def _make_views(cache: CraftCache) -> None:
+    def _make_views(self, cache: CraftCache) -> None:
         # view, not reshape: a copy would not see the step's in-place writes
-        _, B, H, _, C, hd = cache.self_kv[0].shape
+        _, _, B, H, _, C, hd = cache.self_kv.shape
         cache.self_views = [(buf[:, :, :, 0].view(2 * B, H, C, hd),
                              buf[:, :, :, 1].view(2 * B, H, C, hd)) for buf in cache.self_kv]
         cache.cross_views = [(buf[:, :, 0], buf[:, :, 1]) for buf in cache.cross_kv]
-        if cache.self_kv[0].device.type == "cpu":
-            cache.self_attend = [CachedAttention(buf.view(2 * B, H, 2, C, hd))
-                                 for buf in cache.self_kv]
-            cache.cross_attend = [CachedAttention(buf) for buf in cache.cross_kv]
+        if cache.self_kv.device.type == "cpu" and self.head.weight.dtype == torch.float32:
+            cfg = self.config
+            cache.fused = FusedStep(cache.self_kv, cache.cross_kv, H, self.ln_state.eps,
+                                    joint=cfg.cross_kv == "joint", cross_rope=cfg.cross_rope)
 
     def reserve(self, cache: CraftCache, tokens: int) -> None:
         """Make room for `tokens` per row at once (at most max_context_len), so that no later
@@ -412,8 +407,8 @@ class CraftBelief(BeliefModel):
         if needed <= old:
             return
         new = needed if exact else min(max(needed, 2 * old), self.config.max_context_len)
-        cache.self_kv = [_grown(buf, old, new) for buf in cache.self_kv]
-        cache.cross_kv = [_grown(buf, old, new) for buf in cache.cross_kv]
+        cache.self_kv = _grown(cache.self_kv, old, new)
+        cache.cross_kv = _grown(cache.cross_kv, old, new)
         self._make_views(cache)
 
     def _step_weights(self) -> _StepWeights:
@@ -426,7 +421,9 @@ class CraftBelief(BeliefModel):
         modules = [self.head, self.state_embed, self.reward_embed, self.state_blocks,
                    self.reward_blocks, self.cross_blocks, self.ln_state, self.ln_reward,
                    self.ln_belief]
-        sources = [p for m in modules for p in m.parameters()]
+        # the input statistics too: the CPU's fused step reads them from the packing
+        sources = [p for m in modules for p in m.parameters()] + [
+            self.state_mean, self.state_std, self.reward_mean, self.reward_std]
         with torch.no_grad():
             packed = self._pack(sources)
         self.__dict__["_packed"] = packed  # not a submodule or buffer: derived, never saved
@@ -468,7 +465,7 @@ class CraftBelief(BeliefModel):
             cross_qkv = _stack([cross_q[0], (cross_k[0], zero), (c0.attn.value.weight.t(), zero)])
             cross_kv = [torch.stack([k, blk.attn.value.weight.t()])
                         for k, blk in zip(cross_k, self.cross_blocks, strict=True)]
-        return _StepWeights(
+        packed = _StepWeights(
             sources=sources, key=(sources[0].data_ptr(), sum(map(_VERSION, sources))),
             embed=embed, qkv=qkv, proj=proj, ffn=ffn, final=final, cross_qkv=cross_qkv,
             cross_kv=cross_kv,
@@ -479,14 +476,35 @@ class CraftBelief(BeliefModel):
             head=_folded(self.head, self.ln_belief),
             rot=torch.complex(self.rope.cos, self.rope.sin),
         )
+        if self.head.weight.device.type == "cpu" and self.head.weight.dtype == torch.float32:
+            packed.fused = fused_weights(packed, self.state_mean, self.state_std,
+                                         self.reward_mean, self.reward_std)
+        return packed
+
+    @torch.no_grad()
+    def step(self, cache: CraftCache, state: Tensor, arrival_reward: Tensor, reset: Tensor,
+             action: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """`BeliefModel.step`; on a CPU (`step_kernel = "auto"`) one compiled kernel
+        (`FusedStep`) from the raw inputs to mu and std, each row at its own position
+        (`step_graphs = "buckets"` runs the GPU's bucketed code instead, op by op)."""
+        if cache.fused is None or self.step_kernel != "auto" or self.step_graphs == "buckets":
+            return super().step(cache, state, arrival_reward, reset, action)
+        self._check_step(cache, state, arrival_reward, reset)
+        weights = self._step_weights().fused
+        belief = cache.fused(state, arrival_reward, reset, cache.lengths, weights)
+        if belief is None:  # a row past the buffers' capacity: nothing was stepped
+            self._check_context_len(cache.fused.needed)
+            self._grow(cache, cache.fused.needed)
+            belief = cache.fused(state, arrival_reward, reset, cache.lengths, weights)
+        return belief
 
     def _step(self, cache: CraftCache, state: Tensor, reward_token: Tensor,
               prev_action: Tensor | None, n_max: int, aligned: bool) -> Tensor:
-        # The eval-mode network (no dropout) in few operations on packed weights
-        # (`_StepWeights`): the state and reward streams go through their self-attention
-        # stacks together (one SDPA over both streams' caches), then the cross-attention.
-        # Aligned rows (all at position n_max: a rollout) write by slice and attend without
-        # masks; rows at different positions (after a per-row `clear`) by index, with masks.
+        # The eval-mode network (no dropout) op by op on packed weights (`_StepWeights`):
+        # the state and reward streams go through their self-attention stacks together (one
+        # SDPA over both streams' caches), then the cross-attention. Aligned rows (all at
+        # position n_max: a rollout) write by slice and attend without masks; rows at
+        # different positions (after a per-row `clear`) by index, with masks.
         if torch.is_autocast_enabled(state.device.type):
             # the step's precision is its cache's (kv_dtype); autocast would round the packed
             # weights' products and the residual stream to bf16 as well
@@ -503,8 +521,7 @@ class CraftBelief(BeliefModel):
         pos = cache.lengths
         if aligned:
             rot = P.rot[n_max]  # (hd/2,): the same for every row and head
-            at = _At(rot, rot, n_max + 1, n_max, None, None, n_max, None, None,
-                     self_lengths=n_max + 1, cross_lengths=n_max)
+            at = _At(rot, rot, n_max + 1, n_max, None, None, n_max, None, None)
         else:
             rot = P.rot[pos][:, None]  # (B, 1, hd/2): over heads
             slots = torch.arange(n_max + 1, device=pos.device)
@@ -514,13 +531,9 @@ class CraftBelief(BeliefModel):
             # finite, the caller replaces their output by the prior
             cross[:, 0] |= pos == 0
             rows = torch.arange(pos.shape[0], device=pos.device)
-            # the fused attention's lengths (CPU only: a GPU reads the masks, with no sync)
-            lengths = pos.numpy() if pos.device.type == "cpu" else None
             # rot[:, None]: also over the stacked query/key axis
             at = _At(rot, rot[:, None], n_max + 1, n_max, self_mask, cross[:, None, None],
-                     None, rows, pos,
-                     self_lengths=None if lengths is None else np.tile(lengths + 1, 2),
-                     cross_lengths=None if lengths is None else np.maximum(lengths, 1))
+                     None, rows, pos)
         if n_max == 0:
             # every row is at its context's first token: the caller uses the prior, but the
             # token's keys and values are cached
@@ -573,16 +586,14 @@ class CraftBelief(BeliefModel):
         cross = (slots < n) | (slots == 0)
         rot = P.rot.index_select(0, n)  # (1, hd/2)
         return _At(rot, rot, bucket, bucket, (slots <= n)[None, None, None],
-                   cross[None, None, None], None, None, n, None, None)
+                   cross[None, None, None], None, None, n)
 
-    def _attend(self, q: Tensor, keys: Tensor, values: Tensor,
-                fused: CachedAttention | None, length: int, mask: Tensor | None,
-                lengths: np.ndarray | int | None) -> Tensor:
+    @staticmethod
+    def _attend(q: Tensor, keys: Tensor, values: Tensor, length: int,
+                mask: Tensor | None) -> Tensor:
         """One query per row and head, q (R, H, hd), over the cache's first `length` slots
-        (keys and values (R, H, capacity, hd); `fused` their buffer's fused attention, None
-        off the CPU), `mask` or `lengths` saying which of them each row reads -> (R, H, hd)."""
-        if fused is not None and lengths is not None and self.step_attention == "auto":
-            return fused(q, lengths)
+        (keys and values (R, H, capacity, hd)), `mask` saying which of them each row reads
+        (None: all) -> (R, H, hd)."""
         a = F.scaled_dot_product_attention(q.to(keys.dtype).unsqueeze(2), keys[:, :, :length],
                                            values[:, :, :length], attn_mask=mask)
         return a.squeeze(2)
@@ -602,9 +613,8 @@ class CraftBelief(BeliefModel):
             y = torch.baddbmm(P.qkv[i][1], F.layer_norm(x, (d,), eps=eps), P.qkv[i][0])
             _rotate_(y[..., :2 * d].view(2, B, 2, H, hd), at.rot_s)  # queries and keys
             at.write(buf, y[..., d:].view(2, B, 2, H, hd).transpose(2, 3), rows_axis=1)
-            a = self._attend(y[..., :d].view(2 * B, H, hd), keys, values,
-                             cache.self_attend[i] if cache.self_attend else None,
-                             at.self_len, at.self_mask, at.self_lengths)  # (2B, H, hd)
+            a = self._attend(y[..., :d].view(2 * B, H, hd), keys, values, at.self_len,
+                             at.self_mask)  # (2B, H, hd)
             x = x + torch.baddbmm(P.proj[i][1], a.reshape(2, B, d).to(x.dtype), P.proj[i][0])
             w1, b1, w2, b2 = P.ffn[i]
             g = F.gelu(torch.baddbmm(b1, F.layer_norm(x, (d,), eps=eps), w1))
@@ -644,9 +654,8 @@ class CraftBelief(BeliefModel):
                                 P.cross_q[i][0])
                 if cfg.cross_rope:
                     _rotate_(q.view(B, H, hd), at.rot)
-            a = self._attend(q.view(B, H, hd), keys, values,
-                             cache.cross_attend[i] if cache.cross_attend else None,
-                             at.cross_len, at.cross_mask, at.cross_lengths)  # (B, H, hd)
+            a = self._attend(q.view(B, H, hd), keys, values, at.cross_len,
+                             at.cross_mask)  # (B, H, hd)
             h = h + torch.addmm(P.cross_proj[i][1], a.reshape(B, d).to(h.dtype),
                                 P.cross_proj[i][0])
             w1, b1, w2, b2 = P.cross_ffn[i]

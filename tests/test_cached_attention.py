@@ -5,7 +5,6 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from craft_model import build_belief, modeling_craft
 from craft_model.cached_attention import CachedAttention
 
 
@@ -86,37 +85,3 @@ def test_rejects_what_it_cannot_read():
         attend(q, np.array([1, 2], np.int64))
     with pytest.raises(ValueError, match=r"q must be \(rows, heads, head_dim\) = \(3, 2, 8\)"):
         attend(q[:, :1], 4)
-
-
-@pytest.mark.parametrize("kv_dtype", [torch.float32, torch.bfloat16])
-def test_craft_step_on_a_cpu_attends_with_it_and_agrees_with_sdpa(monkeypatch, kv_dtype):
-    calls = []
-
-    class Counted(CachedAttention):
-        def __call__(self, q, lengths):
-            calls.append(self._kv.dtype)
-            return super().__call__(q, lengths)
-
-    monkeypatch.setattr(modeling_craft, "CachedAttention", Counted)
-    torch.manual_seed(0)
-    belief = build_belief("craft", 5, 2, d_model=16, n_heads=2, state_embed_dim=8,
-                          reward_embed_dim=8, ffn_dim=32, latent_dim=3).eval()
-    g = torch.Generator().manual_seed(1)
-    states, rewards = torch.randn(2, 30, 5, generator=g), torch.randn(2, 30, generator=g)
-    resets = torch.zeros(2, 30, dtype=torch.bool)
-    resets[:, 0] = True
-    outputs = {}
-    for attention in ("auto", "sdpa"):
-        belief.step_attention = attention
-        cache = belief.start(2, kv_dtype=kv_dtype)
-        outputs[attention] = torch.stack([belief.step(cache, states[:, t], rewards[:, t],
-                                                     resets[:, t])[0] for t in range(30)])
-        if attention == "auto":
-            # per step: one self-attention over both streams, one cross-attention (after the
-            # first step, which has nothing to cross-attend to)
-            bits = np.uint16 if kv_dtype == torch.bfloat16 else np.float32
-            assert len(calls) == 30 + 29 and set(calls) == {np.dtype(bits)}
-            calls.clear()
-    assert not calls  # "sdpa" does not use it
-    atol = 1e-5 if kv_dtype == torch.float32 else 5e-3
-    torch.testing.assert_close(outputs["auto"], outputs["sdpa"], rtol=0, atol=atol)
