@@ -14,9 +14,9 @@ n_H x 500 steps, 2 environment processes):
                does not depend on its weights, so a freshly built one stands in), its step
                cache's dtype chosen by ``--belief-kv-dtype auto`` (the default; printed)
   craft-bf16, craft-fp32  the same with ``--belief-kv-dtype bfloat16`` and ``float32``
-  craft-sdpa   ``craft`` with the step's attention as PyTorch's SDPA
-               (``CraftBelief.step_attention = "sdpa"``), the cache's dtype chosen by ``auto``
-               for it: the step before the fused CPU attention, against which it is measured
+  craft-ops    ``craft`` with the step run op by op in PyTorch, its attentions SDPA
+               (``CraftBelief.step_kernel = "ops"``), the cache's dtype chosen by ``auto`` for
+               it: the step without the fused CPU kernel, against which that is measured
   none+exp     ``--belief none`` writing RUN/experience/ as well (what the dataset costs)
   sb3          stable-baselines3's PPO (the same PPO settings and network, VecNormalize for the
                same normalisation, the same truncation bootstrapping) on an adapter of the same
@@ -49,7 +49,7 @@ import torch
 
 def ours(out: Path, belief: str, args, experience: bool = False,
          kv_dtype: str = "auto", step_groups: int = 1, backend: str = "local",
-         attention: str = "auto") -> float:
+         step_kernel: str = "auto") -> float:
     from craft_model import build_belief, save_belief
     from craft_model.modeling_craft import CraftBelief
     from pipelines.rl.finetune import FinetuneConfig, finetune
@@ -60,7 +60,7 @@ def ours(out: Path, belief: str, args, experience: bool = False,
                                out.with_name(out.name + "-init")))
         mode = "frozen"
     steps = args.num_envs * args.episodes_per_meta * 500
-    CraftBelief.step_attention = attention  # the run's belief is loaded in this process
+    CraftBelief.step_kernel = step_kernel  # the run's belief is loaded in this process
     try:
         run = finetune(FinetuneConfig(
             out=out, belief=belief, belief_init=init, belief_mode=mode, benchmark="ML10",
@@ -69,7 +69,7 @@ def ours(out: Path, belief: str, args, experience: bool = False,
             belief_kv_dtype=kv_dtype, step_groups=step_groups, backend=backend,
             checkpoint_every=args.updates, show_progress=False))
     finally:
-        CraftBelief.step_attention = "auto"
+        CraftBelief.step_kernel = "auto"
     records = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     timed = records[1:]  # the first update warms up
     seconds = sum(r["rollout_s"] + r["elbo_s"] + r["ppo_s"] + r["io_s"] + r["checkpoint_s"]
@@ -224,10 +224,10 @@ def main() -> None:
         record("craft-bf16", ours(Path(tmp) / "craft-bf16", "craft", args,
                                   kv_dtype="bfloat16"))
         record("craft-fp32", ours(Path(tmp) / "craft-fp32", "craft", args, kv_dtype="float32"))
-        record("craft-sdpa", ours(Path(tmp) / "craft-sdpa", "craft", args, attention="sdpa"))
-        chosen = json.loads((Path(tmp) / "craft-sdpa" / "config.json").read_text())[
+        record("craft-ops", ours(Path(tmp) / "craft-ops", "craft", args, step_kernel="ops"))
+        chosen = json.loads((Path(tmp) / "craft-ops" / "config.json").read_text())[
             "belief_kv_dtype_chosen"]
-        print(f"(craft-sdpa: --belief-kv-dtype auto chose {chosen})", flush=True)
+        print(f"(craft-ops: --belief-kv-dtype auto chose {chosen})", flush=True)
         record("none+exp", ours(Path(tmp) / "none-exp", "none", args, experience=True))
         if args.ray:
             record("ray", ours(Path(tmp) / "ray", "none", args, backend="ray"))
@@ -254,8 +254,8 @@ def main() -> None:
           "cost in the rollout what it costs alone)")
     print(f"craft-bf16 / none {rate['craft-bf16'] / rate['none']:.2f}  (the bfloat16 cache)")
     print(f"craft-fp32 / none {rate['craft-fp32'] / rate['none']:.2f}  (the float32 cache)")
-    print(f"craft-sdpa / none {rate['craft-sdpa'] / rate['none']:.2f}  (the step's attention "
-          "as SDPA)")
+    print(f"craft-ops / none {rate['craft-ops'] / rate['none']:.2f}  (the step op by op, "
+          "SDPA)")
     print(f"none+exp / none {rate['none+exp'] / rate['none']:.2f}  (the experience dataset)")
     if args.ray:
         print(f"ray / none      {rate['ray'] / rate['none']:.2f}  (Ray actors for workers)")
