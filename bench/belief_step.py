@@ -11,7 +11,8 @@ in the same run, the floor: one `torch.bmm` that reads as many bytes as the step
 read (all cached keys and values of the T tokens, laid out as the cache is; for a bfloat16
 cache the faster of a bfloat16 and a float32 bmm of those bytes). It prints both,
 their ratio, and the fixed part of the step (the step at T = 2, where almost nothing is read)
-beside its own floor: one matmul that reads as many bytes as the step's weights.
+beside its own floor: one matmul (or matrix-vector product, the faster) that reads as many
+bytes as the step's weights.
 
 The timed caches are filled with random keys and values (the cost does not depend on them);
 separately, a run of `--check-len` real steps is compared with a float32 `infer` of the same
@@ -115,15 +116,18 @@ def floor_seconds(cache, context: int, device: torch.device, repeats: int) -> tu
 
 def weights_floor_seconds(belief, batch: int, device: torch.device,
                           repeats: int) -> tuple[float, int]:
-    """Seconds of one matmul of `batch` rows that reads as many float32 bytes as the step's
-    weights (every parameter but the decoders', which a step does not use), and those bytes:
-    the floor of the fixed part, which reads all of them once a step whatever the context."""
+    """Seconds to read as many float32 bytes as the step's weights (every parameter but the
+    decoders', which a step does not use), and those bytes: the floor of the fixed part,
+    which reads all of them once a step whatever the context. The faster of one matmul of
+    `batch` rows and one matrix-vector product (which reads at the memory's speed where a
+    CPU matmul of a few rows first packs its matrix) over weights of that size."""
     nbytes = sum(p.numel() * p.element_size() for name, p in belief.named_parameters()
                  if not name.split(".")[0].endswith("decoder"))
     width = belief.config.d_model
-    weights = torch.randn(width, nbytes // (4 * width), device=device)
-    rows = torch.randn(batch, width, device=device)
-    return median_time(lambda: torch.mm(rows, weights), device, repeats), nbytes
+    weights = torch.randn(nbytes // (4 * width), width, device=device)
+    rows, row = torch.randn(batch, width, device=device), torch.randn(width, device=device)
+    return min(median_time(lambda: torch.mm(rows, weights.t()), device, repeats),
+               median_time(lambda: torch.mv(weights, row), device, repeats)), nbytes
 
 
 def main() -> None:
@@ -183,7 +187,7 @@ def main() -> None:
             floor_s, nbytes = weights_floor_seconds(belief, batch, device, args.repeats)
             print(f"{tag}  fixed part (step at T = 2): "
                   f"{fixed * 1e3:.3f} ms; its floor, the step's {nbytes / 1e6:.1f} MB of "
-                  f"weights read by one matmul: {floor_s * 1e3:.3f} ms "
+                  f"weights read by one matmul or mv: {floor_s * 1e3:.3f} ms "
                   f"({fixed / floor_s:.2f}x)")
         if args.check_len:
             diff = check(belief, batch, args.check_len, dtype, device, args.state_dim,
