@@ -4,18 +4,18 @@ A step's fixed-size work (embeddings, projections, RoPE of one position, norms, 
 the head) is a few dozen small operations on a batch of a few rows. Run op by op in PyTorch it
 costs several times the time its weights take to read: each matmul packs its weight matrix
 before it multiplies four rows by it, and each operation costs its dispatch. Here the whole
-step is one numba call: every linear map reads its (out, in) weights once, four rows at a
-time (`_affine`), and the attentions over the cache are `cached_attention`'s kernel, called
-in place.
+step is one numba call: every linear map reads its (out, in) weights once, four rows of input
+by two of weights at a time (`_affine`), and the attentions over the cache are
+`cached_attention`'s kernel, on the cache in place.
 
     step = FusedStep(self_kv, cross_kv, heads, eps, joint, cross_rope)  # once per buffer set
-    mu, std = step(state, arrival_reward, reset, lengths, norms, weights)
+    mu, std = step(state, arrival_reward, reset, lengths, weights)
 
 It computes what `BeliefModel.step` and `CraftBelief._forward_step` compute op by op
-(normalising the inputs, the network on packed, folded weights, the prior at a context's
-first frame), writes the same cache, and advances the cache's lengths, so the two interchange
-within a context.
-Compiled for the host at first use (a few seconds), then cached on disk.
+(normalising the inputs, the network on the same packed, folded weights, the prior at a
+context's first frame), writes the same cache and advances the cache's lengths, so the two
+interchange within a context. Compiled for the host at first use (about 20 s for a float32
+cache, 8 s for bfloat16, on a 2-core machine), then cached on disk.
 """
 
 from __future__ import annotations

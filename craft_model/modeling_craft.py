@@ -7,7 +7,8 @@ h_i = cross-attention(query u^s_{i+1}; keys u^s_0..u^s_i; values u^r_0..u^r_i)  
       (`cross_kv = "joint"`: keys and values both from [u^s_j ; u^r_j].)
 
 Output t (the belief for acting at s_t) is h_{t-1}; output 0 is the prior. Incremental
-inference keeps keys and values of the three attentions in a per-row cache, see `CraftCache`.
+inference keeps keys and values of the three attentions in a per-row cache, see `CraftCache`;
+on a CPU its step is one compiled kernel (`craft_model.fused_step`).
 """
 
 from __future__ import annotations
