@@ -97,7 +97,9 @@ AGENT_SEED = 0
 # compare runs from hosts where `auto` would choose differently (and the runs from before
 # `auto`, all bfloat16); `craft collect --policy RUN` steps its belief in float32. Since the
 # fused CPU attention a bfloat16 step keeps its query in float32 (beliefs about 2e-3 nearer
-# float32's): a run or evaluation made before and one made after are not bit-identical
+# float32's), and since the fused CPU step (one kernel) every step sums in its own order
+# (within 1e-6 in float32): a run or evaluation made before and one made after are not
+# bit-identical
 KV_DTYPE = ["--belief-kv-dtype", "bfloat16"]
 AGENT_NOISE = "0,0.5,1"  # cycled over an agent collection's meta-episodes, on its mean action
 # what the bars say of a belief system beside craft-frozen
