@@ -412,10 +412,11 @@ def _numpy(x: Tensor, dtype: torch.dtype) -> np.ndarray:
     return x.numpy()
 
 
-def fused_weights(P, state_mean: Tensor, state_std: Tensor, reward_mean: Tensor,
-                  reward_std: Tensor) -> FusedWeights:
+def fused_weights(P, rope_cos: Tensor, rope_sin: Tensor, state_mean: Tensor,
+                  state_std: Tensor, reward_mean: Tensor, reward_std: Tensor) -> FusedWeights:
     """A `_StepWeights` (its weights (in, out)) as `FusedWeights` (out, in), on the CPU, with
-    views of the model's input statistics (float32 CPU buffers, changed in place)."""
+    views of the model's RoPE tables and input statistics (float32 CPU buffers, changed in
+    place if at all)."""
     def t(w: Tensor) -> np.ndarray:
         return w.detach().transpose(-1, -2).contiguous().float().numpy()
 
@@ -448,8 +449,7 @@ def fused_weights(P, state_mean: Tensor, state_std: Tensor, reward_mean: Tensor,
         cross_ffn_w1=blocks(P.cross_ffn, 0, True), cross_ffn_b1=blocks(P.cross_ffn, 1, False),
         cross_ffn_w2=blocks(P.cross_ffn, 2, True), cross_ffn_b2=blocks(P.cross_ffn, 3, False),
         head_w=t(P.head[0]), head_b=v(P.head[1]),
-        cos=np.ascontiguousarray(P.rot.real.float().numpy()),
-        sin=np.ascontiguousarray(P.rot.imag.float().numpy()),
+        cos=rope_cos.numpy(), sin=rope_sin.numpy(),
         zeros=np.zeros(d, np.float32),
         state_mean=state_mean.numpy(), state_std=state_std.numpy(),
         reward_mean=reward_mean.view(1).numpy(), reward_std=reward_std.view(1).numpy(),

@@ -478,8 +478,8 @@ class CraftBelief(BeliefModel):
             rot=torch.complex(self.rope.cos, self.rope.sin),
         )
         if self.head.weight.device.type == "cpu" and self.head.weight.dtype == torch.float32:
-            packed.fused = fused_weights(packed, self.state_mean, self.state_std,
-                                         self.reward_mean, self.reward_std)
+            packed.fused = fused_weights(packed, self.rope.cos, self.rope.sin, self.state_mean,
+                                         self.state_std, self.reward_mean, self.reward_std)
         return packed
 
     @torch.no_grad()
@@ -488,10 +488,13 @@ class CraftBelief(BeliefModel):
         """`BeliefModel.step`; on a CPU (`step_kernel = "auto"`) one compiled kernel
         (`FusedStep`) from the raw inputs to mu and std, each row at its own position
         (`step_graphs = "buckets"` runs the GPU's bucketed code instead, op by op)."""
-        if cache.fused is None or self.step_kernel != "auto" or self.step_graphs == "buckets":
+        fused = self.step_kernel == "auto" and self.step_graphs != "buckets" and \
+            cache.fused is not None
+        # (no packing for it where the weights are not float32 on the CPU)
+        weights = self._step_weights().fused if fused else None
+        if weights is None:
             return super().step(cache, state, arrival_reward, reset, action)
         self._check_step(cache, state, arrival_reward, reset)
-        weights = self._step_weights().fused
         belief = cache.fused(state, arrival_reward, reset, cache.lengths, weights)
         if belief is None:  # a row past the buffers' capacity: nothing was stepped
             self._check_context_len(cache.fused.needed)
