@@ -2,6 +2,7 @@
 
     python bench/belief_step.py [--contexts 2 1000 2500 5000] [--batch 4] [--threads 1]
                                 [--kv-dtype bfloat16 float32] [--kernel auto ops]
+                                [--step-threads 1 2]
                                 [--device cuda --step-graphs auto off]
 
 On the CPU a step at a long context is bound by reading the keys and values its three
@@ -19,9 +20,11 @@ separately, a run of `--check-len` real steps is compared with a float32 `infer`
 frames, and its largest difference printed, so that every figure is of a step that computes the
 right numbers. `--kernel auto ops` times the step as it runs (`CraftBelief.step_kernel`: on
 a CPU one compiled kernel, `craft_model.fused_step`) and op by op in PyTorch (its attentions
-`scaled_dot_product_attention`), in the same run. On a GPU, `--step-graphs auto off` times the
-step replayed as CUDA graphs (one per bucket of positions) and op by op. Default model sizes
-are the paper's (d 256, 1 block, 4 heads, FFN 512).
+`scaled_dot_product_attention`), in the same run; `--step-threads 1 2` times the compiled
+kernel on each number of threads (`CraftBelief.step_threads`), each beside floors read by as
+many torch threads (`--threads`: the op-by-op step's torch threads and its floors'). On a GPU,
+`--step-graphs auto off` times the step replayed as CUDA graphs (one per bucket of positions)
+and op by op. Default model sizes are the paper's (d 256, 1 block, 4 heads, FFN 512).
 """
 
 from __future__ import annotations
@@ -149,6 +152,8 @@ def main() -> None:
                         help="CraftBelief.step_graphs: on a GPU, auto replays CUDA graphs")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch CPU threads (0: torch's choice)")
+    parser.add_argument("--step-threads", type=int, nargs="+", default=[1, 2],
+                        help="CraftBelief.step_threads of the compiled CPU step")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -158,13 +163,18 @@ def main() -> None:
                           max_context_len=max(*args.contexts, 10_000)).to(device).eval()
     print(f"craft step, device {device}, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads")
-    print(f"{'kernel':>6} {'graphs':>6} {'kv':>8} {'batch':>5} {'T':>6} {'step ms':>8} "
-          f"{'floor ms':>9} {'MB read':>8} {'step/floor':>10}")
+    print(f"{'kernel':>6} {'graphs':>6} {'thr':>3} {'kv':>8} {'batch':>5} {'T':>6} "
+          f"{'step ms':>8} {'floor ms':>9} {'MB read':>8} {'step/floor':>10}")
     results = {}
-    for kernel, graphs, batch, kv in itertools.product(args.kernel, args.step_graphs,
-                                                       args.batch, args.kv_dtype):
-        belief.step_kernel, belief.step_graphs = kernel, graphs
-        tag = f"{kernel:>6} {graphs:>6} {kv:>8} {batch:>5}"
+    fused = device.type == "cpu"  # where step_kernel "auto" is the compiled kernel
+    runs = [(kernel, graphs, threads, batch, kv)
+            for kernel, graphs in itertools.product(args.kernel, args.step_graphs)
+            for threads in (args.step_threads if kernel == "auto" and fused else [None])
+            for batch, kv in itertools.product(args.batch, args.kv_dtype)]
+    torch_threads = torch.get_num_threads()
+    for kernel, graphs, threads, batch, kv in runs:
+        belief.step_kernel, belief.step_graphs, belief.step_threads = kernel, graphs, threads
+        tag = f"{kernel:>6} {graphs:>6} {threads or '-':>3} {kv:>8} {batch:>5}"
         dtype = getattr(torch, kv)
         for T in args.contexts:
             cache = filled_cache(belief, batch, T - 1, dtype)
@@ -178,13 +188,17 @@ def main() -> None:
                 cache.lengths.fill_(T - 1)
 
             step_s = median_time(step, device, args.repeats, rewind)
+            torch.set_num_threads(threads or torch_threads)
             floor_s, nbytes = floor_seconds(cache, T, device, args.repeats)
-            results[kernel, graphs, batch, kv, T] = step_s
+            torch.set_num_threads(torch_threads)
+            results[kernel, graphs, threads, batch, kv, T] = step_s
             print(f"{tag} {T:>6} {step_s * 1e3:>8.3f} {floor_s * 1e3:>9.3f} "
                   f"{nbytes / 1e6:>8.1f} {step_s / floor_s:>10.2f}")
         if 2 in args.contexts:
-            fixed = results[kernel, graphs, batch, kv, 2]
+            fixed = results[kernel, graphs, threads, batch, kv, 2]
+            torch.set_num_threads(threads or torch_threads)
             floor_s, nbytes = weights_floor_seconds(belief, batch, device, args.repeats)
+            torch.set_num_threads(torch_threads)
             print(f"{tag}  fixed part (step at T = 2): "
                   f"{fixed * 1e3:.3f} ms; its floor, the step's {nbytes / 1e6:.1f} MB of "
                   f"weights read by one matmul or mv: {floor_s * 1e3:.3f} ms "

@@ -14,6 +14,9 @@ n_H x 500 steps, 2 environment processes):
                does not depend on its weights, so a freshly built one stands in), its step
                cache's dtype chosen by ``--belief-kv-dtype auto`` (the default; printed)
   craft-bf16, craft-fp32  the same with ``--belief-kv-dtype bfloat16`` and ``float32``
+  craft-1thread  ``craft`` with its fused CPU step on one thread (``CraftBelief.step_threads
+               = 1``), where ``craft`` steps its rows in as many threads as the process has
+               cores, at most 2
   craft-ops    ``craft`` with the step run op by op in PyTorch, its attentions SDPA
                (``CraftBelief.step_kernel = "ops"``), the cache's dtype chosen by ``auto`` for
                it: the step without the fused CPU kernel, against which that is measured
@@ -24,9 +27,9 @@ n_H x 500 steps, 2 environment processes):
   env only     the same MetaVectorEnv stepped with fixed random actions and no learner at all:
                the ceiling of any learner on it, so env-only / sb3 bounds none / sb3
   belief step  the frozen CRAFT belief stepped alone over one meta-episode of the same shape
-               (``BeliefTracker``, the cache ``auto`` chooses, one thread, no environments):
-               its seconds per vector step b bound craft / none by t / (t + b), t = none's
-               seconds per step
+               (``BeliefTracker``, the cache ``auto`` chooses, no environments), its step's
+               threads as ``craft``'s and on one thread: its seconds per vector step b bound
+               craft / none by t / (t + b), t = none's seconds per step
 
 Each system first runs one update that is not timed: it starts the environment processes and
 builds MetaWorld's environments as their tasks are first drawn (a cost that would otherwise fall
@@ -49,7 +52,7 @@ import torch
 
 def ours(out: Path, belief: str, args, experience: bool = False,
          kv_dtype: str = "auto", step_groups: int = 1, backend: str = "local",
-         step_kernel: str = "auto") -> float:
+         step_kernel: str = "auto", step_threads: int | None = None) -> float:
     from craft_model import build_belief, save_belief
     from craft_model.modeling_craft import CraftBelief
     from pipelines.rl.finetune import FinetuneConfig, finetune
@@ -60,7 +63,8 @@ def ours(out: Path, belief: str, args, experience: bool = False,
                                out.with_name(out.name + "-init")))
         mode = "frozen"
     steps = args.num_envs * args.episodes_per_meta * 500
-    CraftBelief.step_kernel = step_kernel  # the run's belief is loaded in this process
+    # the run's belief is loaded in this process
+    CraftBelief.step_kernel, CraftBelief.step_threads = step_kernel, step_threads
     try:
         run = finetune(FinetuneConfig(
             out=out, belief=belief, belief_init=init, belief_mode=mode, benchmark="ML10",
@@ -69,7 +73,7 @@ def ours(out: Path, belief: str, args, experience: bool = False,
             belief_kv_dtype=kv_dtype, step_groups=step_groups, backend=backend,
             checkpoint_every=args.updates, show_progress=False))
     finally:
-        CraftBelief.step_kernel = "auto"
+        CraftBelief.step_kernel, CraftBelief.step_threads = "auto", None
     records = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     timed = records[1:]  # the first update warms up
     seconds = sum(r["rollout_s"] + r["elbo_s"] + r["ppo_s"] + r["io_s"] + r["checkpoint_s"]
@@ -171,7 +175,7 @@ def env_only(args) -> float:
     return args.updates * args.num_envs * T / seconds
 
 
-def belief_step_seconds(args) -> tuple[float, str]:
+def belief_step_seconds(args, step_threads: int | None = None) -> tuple[float, str]:
     """Seconds per vector step of the frozen CRAFT belief alone over one meta-episode of
     ``num_envs`` rows (states drawn at random: the cost does not depend on the values), its
     cache in the dtype ``auto`` chooses, and that dtype."""
@@ -180,6 +184,7 @@ def belief_step_seconds(args) -> tuple[float, str]:
 
     T = args.episodes_per_meta * 500
     belief = build_belief("craft", state_dim=39, action_dim=4).eval()
+    belief.step_threads = step_threads
     rng = np.random.default_rng(0)
     states = torch.from_numpy(rng.normal(size=(T, args.num_envs, 39)).astype(np.float32))
     rewards = rng.uniform(0, 10, (T, args.num_envs)).astype(np.float32)
@@ -224,6 +229,8 @@ def main() -> None:
         record("craft-bf16", ours(Path(tmp) / "craft-bf16", "craft", args,
                                   kv_dtype="bfloat16"))
         record("craft-fp32", ours(Path(tmp) / "craft-fp32", "craft", args, kv_dtype="float32"))
+        record("craft-1thread", ours(Path(tmp) / "craft-1thread", "craft", args,
+                                     step_threads=1))
         record("craft-ops", ours(Path(tmp) / "craft-ops", "craft", args, step_kernel="ops"))
         chosen = json.loads((Path(tmp) / "craft-ops" / "config.json").read_text())[
             "belief_kv_dtype_chosen"]
@@ -240,11 +247,12 @@ def main() -> None:
     record("sb3", max(sb3_default, sb3_one))
     record("env only", env_only(args))
     b, b_dtype = belief_step_seconds(args)
+    b_one, _ = belief_step_seconds(args, step_threads=1)
     print(f"(sb3 with torch's default {torch.get_num_threads()} threads {sb3_default:,.0f}, "
           f"with 1 thread {sb3_one:,.0f} frames/s)")
     t_none = args.num_envs / rate["none"]
-    print(f"belief step alone {b * 1e3:.2f} ms per vector step ({b_dtype} cache); none "
-          f"{t_none * 1e3:.2f} ms")
+    print(f"belief step alone {b * 1e3:.2f} ms per vector step ({b_dtype} cache; on one "
+          f"thread {b_one * 1e3:.2f} ms); none {t_none * 1e3:.2f} ms")
     print(f"none / sb3      {rate['none'] / rate['sb3']:.2f}  (goal >= 1.2)")
     print(f"env only / sb3  {rate['env only'] / rate['sb3']:.2f}  (no learner on this env "
           "can exceed this / sb3)")
@@ -254,6 +262,8 @@ def main() -> None:
           "cost in the rollout what it costs alone)")
     print(f"craft-bf16 / none {rate['craft-bf16'] / rate['none']:.2f}  (the bfloat16 cache)")
     print(f"craft-fp32 / none {rate['craft-fp32'] / rate['none']:.2f}  (the float32 cache)")
+    print(f"craft-1thread / none {rate['craft-1thread'] / rate['none']:.2f}  (the fused step "
+          "on one thread)")
     print(f"craft-ops / none {rate['craft-ops'] / rate['none']:.2f}  (the step op by op, "
           "SDPA)")
     print(f"none+exp / none {rate['none+exp'] / rate['none']:.2f}  (the experience dataset)")

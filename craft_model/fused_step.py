@@ -14,13 +14,18 @@ by two of weights at a time (`_affine`), and the attentions over the cache are
 It computes what `BeliefModel.step` and `CraftBelief._forward_step` compute op by op
 (normalising the inputs, the network on the same packed, folded weights, the prior at a
 context's first frame), writes the same cache and advances the cache's lengths, so the two
-interchange within a context. Compiled for the host at first use (about 20 s for a float32
-cache, 8 s for bfloat16, on a 2-core machine), then cached on disk.
+interchange within a context. Its rows are independent, so that threads step ranges of them
+at once (`threads`; `CraftBelief.step_threads`). Compiled for the host at first use (about
+20 s for a float32 cache, 8 s for bfloat16, on a 2-core machine), then cached on disk.
 """
 
 from __future__ import annotations
 
+import functools
 import math
+import os
+import queue
+import threading
 from typing import NamedTuple
 
 import numba
@@ -77,20 +82,50 @@ class FusedWeights(NamedTuple):
 
 # -- the kernel's parts ---------------------------------------------------------------------------
 
+@numba.njit(fastmath=_FAST, nogil=True, cache=True, inline="always")
+def _put(out, m, n, value, add):  # pragma: no cover (compiled)
+    if n < out.shape[1]:
+        if add:
+            out[m, n] += value
+        else:
+            out[m, n] = value
+
+
+@numba.njit(fastmath=_FAST, nogil=True, cache=True)
+def _affine_row(x, w, b, out, add):  # pragma: no cover (compiled)
+    """out (N,) <- x (K,) @ w (N, K)^T + b, or += that: four weight rows at a time."""
+    N, K = w.shape
+    last = N - 1
+    for n in range(0, N, 4):
+        wa, wb = w[n], w[min(n + 1, last)]
+        wc, wd = w[min(n + 2, last)], w[min(n + 3, last)]
+        s0 = s1 = s2 = s3 = np.float32(0.0)
+        for k in range(K):
+            a = x[k]
+            s0 += a * wa[k]
+            s1 += a * wb[k]
+            s2 += a * wc[k]
+            s3 += a * wd[k]
+        for j, r in enumerate((s0, s1, s2, s3)):
+            if n + j < N:
+                out[n + j] = out[n + j] + r + b[n + j] if add else r + b[n + j]
+
+
 @numba.njit(fastmath=_FAST, nogil=True, cache=True)
 def _affine(x, w, b, out, add):  # pragma: no cover (compiled)
-    """out (M, N) <- x (M, K) @ w (N, K)^T + b (N,), or out += that with `add`: four rows of x
-    by two rows of w at a time (eight dot products LLVM vectorises), so that each weight is
-    read once per four rows and each row of x once per two weight rows."""
+    """out (M, N) <- x (M, K) @ w (N, K)^T + b (N,), or out += that with `add`: eight dot
+    products at a time, which LLVM vectorises (four rows of x by two rows of w; the last rows
+    of x two by four, a single row one by four), so that each weight is read once per four rows (or
+    once, for fewer) and each row of x once per two or four weight rows. Weight rows past N
+    are computed on the last one and not kept."""
     M, K = x.shape
     N = w.shape[0]
+    last = N - 1
     m = 0
     while m + 4 <= M:
         x0, x1, x2, x3 = x[m], x[m + 1], x[m + 2], x[m + 3]
-        n = 0
-        while n < N:
-            wa = w[n]
-            wb = w[n + 1] if n + 1 < N else w[n]  # an odd last row: computed twice, kept once
+        for n in range(0, N, 2):
+            wa, wb = w[n], w[min(n + 1, last)]
             s0 = s1 = s2 = s3 = t0 = t1 = t2 = t3 = np.float32(0.0)
             for k in range(K):
                 ca, cb = wa[k], wb[k]
@@ -102,33 +137,46 @@ def _affine(x, w, b, out, add):  # pragma: no cover (compiled)
                 t1 += x1[k] * cb
                 t2 += x2[k] * cb
                 t3 += x3[k] * cb
-            for j, (r0, r1, r2, r3) in enumerate(((s0, s1, s2, s3), (t0, t1, t2, t3))):
-                if n + j < N:
-                    bn = b[n + j]
-                    if add:
-                        out[m, n + j] += r0 + bn
-                        out[m + 1, n + j] += r1 + bn
-                        out[m + 2, n + j] += r2 + bn
-                        out[m + 3, n + j] += r3 + bn
-                    else:
-                        out[m, n + j] = r0 + bn
-                        out[m + 1, n + j] = r1 + bn
-                        out[m + 2, n + j] = r2 + bn
-                        out[m + 3, n + j] = r3 + bn
-            n += 2
+            ba, bb = b[n], b[min(n + 1, last)]
+            _put(out, m, n, s0 + ba, add)
+            _put(out, m + 1, n, s1 + ba, add)
+            _put(out, m + 2, n, s2 + ba, add)
+            _put(out, m + 3, n, s3 + ba, add)
+            _put(out, m, n + 1, t0 + bb, add)
+            _put(out, m + 1, n + 1, t1 + bb, add)
+            _put(out, m + 2, n + 1, t2 + bb, add)
+            _put(out, m + 3, n + 1, t3 + bb, add)
         m += 4
-    while m < M:
-        xm = x[m]
-        for n in range(N):
-            wn = w[n]
-            s = np.float32(0.0)
+    if m + 1 == M:
+        _affine_row(x[m], w, b, out[m], add)
+        return
+    while m < M:  # two rows at a time (an odd last one computed twice, kept once)
+        x0, x1 = x[m], x[min(m + 1, M - 1)]
+        for n in range(0, N, 4):
+            wa, wb = w[n], w[min(n + 1, last)]
+            wc, wd = w[min(n + 2, last)], w[min(n + 3, last)]
+            s0 = s1 = s2 = s3 = t0 = t1 = t2 = t3 = np.float32(0.0)
             for k in range(K):
-                s += xm[k] * wn[k]
-            if add:
-                out[m, n] += s + b[n]
-            else:
-                out[m, n] = s + b[n]
-        m += 1
+                a0, a1 = x0[k], x1[k]
+                s0 += a0 * wa[k]
+                s1 += a0 * wb[k]
+                s2 += a0 * wc[k]
+                s3 += a0 * wd[k]
+                t0 += a1 * wa[k]
+                t1 += a1 * wb[k]
+                t2 += a1 * wc[k]
+                t3 += a1 * wd[k]
+            bs = (b[n], b[min(n + 1, last)], b[min(n + 2, last)], b[min(n + 3, last)])
+            _put(out, m, n, s0 + bs[0], add)
+            _put(out, m, n + 1, s1 + bs[1], add)
+            _put(out, m, n + 2, s2 + bs[2], add)
+            _put(out, m, n + 3, s3 + bs[3], add)
+            if m + 1 < M:
+                _put(out, m + 1, n, t0 + bs[0], add)
+                _put(out, m + 1, n + 1, t1 + bs[1], add)
+                _put(out, m + 1, n + 2, t2 + bs[2], add)
+                _put(out, m + 1, n + 3, t3 + bs[3], add)
+        m += 2
 
 
 @numba.njit(fastmath=_FAST, nogil=True, cache=True)
@@ -230,13 +278,17 @@ def _write(buf, row_index, pos, keys, values):  # pragma: no cover (compiled)
 # -- the step ------------------------------------------------------------------------------------
 
 @numba.njit(fastmath=_FAST, nogil=True, cache=True)
-def _craft_step(states, rewards, resets, pos, W, self_kv, cross_kv, heads, eps, joint,
-                cross_rope, mu, std):  # pragma: no cover (compiled)
-    # states (B, S), rewards (B,) float32 raw; resets (B,) bool; pos (B,) int64 each row's
-    # position, advanced by one; self_kv, cross_kv: the cache's buffers, (nb, 2B, H, 2, C,
-    # hd) and (nb, B, H, 2, C, hd), float32 or uint16 (bfloat16's bits); mu, std
-    # (B, L) <- the belief. Returns 0, or, having changed nothing, the slots the buffers
-    # would need for a row whose position is past them.
+def _craft_step(states, rewards, resets, pos, W, self_kv, cross_kv, lo, hi, heads, eps,
+                joint, cross_rope, mu, std):  # pragma: no cover (compiled)
+    # Rows lo..hi-1 of a batch of Bt: states (Bt, S), rewards (Bt,) float32 raw; resets (Bt,)
+    # bool; pos (Bt,) int64 each row's position, advanced by one; self_kv, cross_kv: the
+    # cache's buffers, (nb, 2Bt, H, 2, C, hd) and (nb, Bt, H, 2, C, hd), float32 or uint16
+    # (bfloat16's bits); mu, std (Bt, L) <- the belief. Rows are independent, so that
+    # threads may step disjoint ranges at once. Returns 0, or, having changed nothing, the
+    # slots the buffers would need for a row whose position is past them.
+    Bt = cross_kv.shape[1]
+    states, rewards, resets, pos = states[lo:hi], rewards[lo:hi], resets[lo:hi], pos[lo:hi]
+    mu, std = mu[lo:hi], std[lo:hi]
     B, S = states.shape
     top = 0
     for b in range(B):
@@ -264,9 +316,7 @@ def _craft_step(states, rewards, resets, pos, W, self_kv, cross_kv, heads, eps, 
     hidden = np.empty((2, B, F), np.float32)
     q = np.empty((2 * B * heads, hd), np.float32)
     a = np.empty((2 * B * heads, hd), np.float32)
-    lengths = np.empty(2 * B, np.int64)
-    for b in range(B):
-        lengths[b] = lengths[B + b] = pos[b] + 1  # the token's own slot included
+    lengths = pos + 1  # the token's own slot included
     for s in range(2):
         _affine(inputs[s], W.embed_w1[s], W.embed_b1[s], embedded[s], False)
         for b in range(B):
@@ -279,12 +329,14 @@ def _craft_step(states, rewards, resets, pos, W, self_kv, cross_kv, heads, eps, 
             _affine(xn[s], W.qkv_w[i, s], W.qkv_b[i, s], y[s], False)
             for b in range(B):
                 _rotate_(y[s, b, :2 * d], W.cos[pos[b]], W.sin[pos[b]])  # queries and keys
-            _write(self_kv[i], s * B, pos, y[s, :, d:2 * d], y[s, :, 2 * d:])
+            _write(self_kv[i], s * Bt + lo, pos, y[s, :, d:2 * d], y[s, :, 2 * d:])
             for b in range(B):
                 for h in range(heads):
                     q[(s * B + b) * heads + h] = y[s, b, h * hd:(h + 1) * hd]
-        C = self_kv.shape[4]
-        _attend(q, self_kv[i].reshape(2 * B * heads, 2, C, hd), lengths, heads, scale, a)
+        C, n = self_kv.shape[4], B * heads
+        for s in range(2):
+            rows = self_kv[i, s * Bt + lo:s * Bt + hi].reshape(n, 2, C, hd)
+            _attend(q[s * n:(s + 1) * n], rows, lengths, heads, scale, a[s * n:(s + 1) * n])
         attended = a.reshape(2, B, d)
         for s in range(2):
             _affine(attended[s], W.proj_w[i, s], W.proj_b[i, s], x[s], True)
@@ -315,7 +367,7 @@ def _craft_step(states, rewards, resets, pos, W, self_kv, cross_kv, heads, eps, 
         if cross_rope:
             for b in range(B):
                 _rotate_(keys[b], W.cos[pos[b]], W.sin[pos[b]])
-        _write(cross_kv[i], 0, pos, keys, values)
+        _write(cross_kv[i], lo, pos, keys, values)
     cross_lengths = np.empty(B, np.int64)
     for b in range(B):
         # a row at position 0 has nothing to attend to: it sees slot 0 to stay finite, and
@@ -334,7 +386,8 @@ def _craft_step(states, rewards, resets, pos, W, self_kv, cross_kv, heads, eps, 
             for h in range(heads):
                 qc[b * heads + h] = cq[b, h * hd:(h + 1) * hd]
         C = cross_kv.shape[4]
-        _attend(qc, cross_kv[i].reshape(B * heads, 2, C, hd), cross_lengths, heads, scale, ac)
+        rows = cross_kv[i, lo:hi].reshape(B * heads, 2, C, hd)
+        _attend(qc, rows, cross_lengths, heads, scale, ac)
         _affine(ac.reshape(B, d), W.cross_proj_w[i], W.cross_proj_b[i], h_t, True)
         _normalise(h_t, eps, hn)
         _affine(hn, W.cross_ffn_w1[i], W.cross_ffn_b1[i], hidden[0], False)
@@ -357,7 +410,7 @@ class FusedStep:
     """The CRAFT step over one set of cache buffers, as one compiled kernel (CPU only).
 
         step = FusedStep(self_kv, cross_kv, heads, eps, joint, cross_rope)
-        mu, std = step(state, arrival_reward, reset, lengths, weights)
+        mu, std = step(state, arrival_reward, reset, lengths, weights, threads=2)
 
     `self_kv`: the self-attention blocks' buffer (nb, 2, B, H, 2, C, hd); `cross_kv`: the
     cross-attention blocks' (nb, B, H, 2, C, hd); float32 or bfloat16, contiguous, read and
@@ -370,6 +423,12 @@ class FusedStep:
     at its context's first frame gets the prior. mu and std (B, L) are new tensors. Where a
     row's position is past the buffers' capacity, it changes nothing and returns None, the
     slots needed in `needed`: grow the buffers, and step their new `FusedStep`.
+
+    `threads` > 1 splits the rows into that many contiguous ranges (at most one per row),
+    stepped at once: the caller's thread takes the first, `threads - 1` worker threads the
+    others (the kernel holds no GIL). Rows read the same weights but disjoint caches, so a
+    long context's step, bound by reading its cache, gains nearly the cores it gets. The
+    workers sleep between calls (no spinning), so environment processes keep the cores then.
     """
 
     def __init__(self, self_kv: Tensor, cross_kv: Tensor, heads: int, eps: float,
@@ -385,23 +444,99 @@ class FusedStep:
             bits = buf.view(torch.uint16) if buf.dtype == torch.bfloat16 else buf
             return bits.numpy().reshape(nb, rows, H, 2, C, hd)
 
-        self.batch_size = B
+        self.batch_size, self.capacity = B, C
         self._self_kv, self._cross_kv = numpy(self_kv, 2 * B), numpy(cross_kv, B)
         self._config = (heads, np.float32(eps), joint, cross_rope)
         self.needed = 0
 
     def __call__(self, state: Tensor, arrival_reward: Tensor, reset: Tensor, lengths: Tensor,
-                 weights: FusedWeights) -> tuple[Tensor, Tensor] | None:
+                 weights: FusedWeights, threads: int = 1) -> tuple[Tensor, Tensor] | None:
+        if threads < 1:
+            raise ValueError(f"threads must be at least 1, got {threads}")
+        B = self.batch_size
         L = weights.head_w.shape[0] // 2
-        mu = np.empty((self.batch_size, L), np.float32)
-        std = np.empty((self.batch_size, L), np.float32)
-        self.needed = _craft_step(
-            _numpy(state, torch.float32), _numpy(arrival_reward, torch.float32),
-            _numpy(reset, torch.bool), lengths.numpy(), weights, self._self_kv, self._cross_kv,
-            *self._config, mu, std)
-        if self.needed:
+        mu = np.empty((B, L), np.float32)
+        std = np.empty((B, L), np.float32)
+        pos = lengths.numpy()
+        # checked here, not by each range: a range must not step while another refuses
+        top = int(pos.max()) + 1 if B else 0
+        if top > self.capacity:
+            self.needed = top
             return None
+        self.needed = 0
+        args = (_numpy(state, torch.float32), _numpy(arrival_reward, torch.float32),
+                _numpy(reset, torch.bool), pos, weights, self._self_kv, self._cross_kv)
+        n = max(min(threads, B), 1)
+        ranges = [(B * k // n, B * (k + 1) // n) for k in range(n)]
+        if n == 1:
+            _craft_step(*args, *ranges[0], *self._config, mu, std)
+            return torch.from_numpy(mu), torch.from_numpy(std)
+        with _steps_lock:  # steps from other threads wait: each collects its own outcomes
+            workers = [_worker(k) for k in range(n - 1)]
+            for worker, (lo, hi) in zip(workers, ranges[1:], strict=True):
+                worker.submit(_craft_step, *args, lo, hi, *self._config, mu, std)
+            try:
+                _craft_step(*args, *ranges[0], *self._config, mu, std)
+            finally:  # every worker's outcome collected, so that none is left to the next step
+                outcomes = [worker.outcome() for worker in workers]
+        for ok, error in outcomes:
+            if not ok:
+                raise error
         return torch.from_numpy(mu), torch.from_numpy(std)
+
+
+@functools.cache
+def default_step_threads() -> int:
+    """The fused step's threads where none are asked for: the cores this process may use, at
+    most 2."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(1, min(2, cores or 1))
+
+
+class _Worker:
+    """A daemon thread that runs the calls put to it one at a time, each outcome collected by
+    `outcome()`: (True, its result) or (False, what it raised). Two simple queues: a
+    handover costs about 13 us here, against a `ThreadPoolExecutor`'s 22-33 us."""
+
+    def __init__(self):
+        self._inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._outbox: queue.SimpleQueue = queue.SimpleQueue()
+        threading.Thread(target=self._serve, name="craft-step", daemon=True).start()
+
+    def _serve(self) -> None:
+        while True:
+            fn, args = self._inbox.get()
+            try:
+                self._outbox.put((True, fn(*args)))
+            except BaseException as error:  # noqa: BLE001 (raised again in the caller)
+                self._outbox.put((False, error))
+
+    def submit(self, fn, *args) -> None:
+        self._inbox.put((fn, args))
+
+    def outcome(self) -> tuple[bool, object]:
+        return self._outbox.get()
+
+
+_workers: list[_Worker] = []  # started as steps first ask for them, kept between steps
+_steps_lock = threading.Lock()
+
+
+def _worker(k: int) -> _Worker:
+    while len(_workers) <= k:
+        _workers.append(_Worker())
+    return _workers[k]
+
+
+def _forget_workers() -> None:
+    # a forked child has none of its parent's threads: its first step starts its own (and
+    # a lock that a parent's thread held at the fork is held for ever in the child)
+    global _steps_lock
+    _workers.clear()
+    _steps_lock = threading.Lock()
+
+
+os.register_at_fork(after_in_child=_forget_workers)
 
 
 def _numpy(x: Tensor, dtype: torch.dtype) -> np.ndarray:

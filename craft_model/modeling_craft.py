@@ -8,7 +8,8 @@ h_i = cross-attention(query u^s_{i+1}; keys u^s_0..u^s_i; values u^r_0..u^r_i)  
 
 Output t (the belief for acting at s_t) is h_{t-1}; output 0 is the prior. Incremental
 inference keeps keys and values of the three attentions in a per-row cache, see `CraftCache`;
-on a CPU its step is one compiled kernel (`craft_model.fused_step`).
+on a CPU its step is one compiled kernel (`craft_model.fused_step`), the batch's rows split
+over `step_threads` threads.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from craft_model.configuration_craft import CraftConfig
-from craft_model.fused_step import FusedStep, FusedWeights, fused_weights
+from craft_model.fused_step import FusedStep, FusedWeights, default_step_threads, fused_weights
 from craft_model.modeling_belief import BeliefCache, BeliefModel
 
 CACHE_CHUNK = 256  # first cache capacity; it doubles when full
@@ -318,6 +319,11 @@ class CraftBelief(BeliefModel):
     # (or as CUDA graphs, `step_graphs`); "ops" op by op everywhere, with SDPA: the reference
     # the tests hold the kernel to and `bench/belief_step.py` times it against.
     step_kernel = "auto"
+    # Threads of the CPU's fused step, each stepping its share of the rows: None is the cores
+    # this process may use, at most 2 (a 2-core machine measured it: `bench/belief_step.py
+    # --step-threads`). Its workers sleep between steps, so they take no core from the
+    # environment processes while those step.
+    step_threads: int | None = None
 
     def __init__(self, config: CraftConfig):
         super().__init__(config)
@@ -486,8 +492,9 @@ class CraftBelief(BeliefModel):
     def step(self, cache: CraftCache, state: Tensor, arrival_reward: Tensor, reset: Tensor,
              action: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """`BeliefModel.step`; on a CPU (`step_kernel = "auto"`) one compiled kernel
-        (`FusedStep`) from the raw inputs to mu and std, each row at its own position
-        (`step_graphs = "buckets"` runs the GPU's bucketed code instead, op by op)."""
+        (`FusedStep`) from the raw inputs to mu and std, each row at its own position, the
+        rows split over `step_threads` threads (`step_graphs = "buckets"` runs the GPU's
+        bucketed code instead, op by op)."""
         fused = self.step_kernel == "auto" and self.step_graphs != "buckets" and \
             cache.fused is not None
         # (no packing for it where the weights are not float32 on the CPU)
@@ -495,11 +502,12 @@ class CraftBelief(BeliefModel):
         if weights is None:
             return super().step(cache, state, arrival_reward, reset, action)
         self._check_step(cache, state, arrival_reward, reset)
-        belief = cache.fused(state, arrival_reward, reset, cache.lengths, weights)
+        threads = self.step_threads or default_step_threads()
+        belief = cache.fused(state, arrival_reward, reset, cache.lengths, weights, threads)
         if belief is None:  # a row past the buffers' capacity: nothing was stepped
             self._check_context_len(cache.fused.needed)
             self._grow(cache, cache.fused.needed)
-            belief = cache.fused(state, arrival_reward, reset, cache.lengths, weights)
+            belief = cache.fused(state, arrival_reward, reset, cache.lengths, weights, threads)
         return belief
 
     def _step(self, cache: CraftCache, state: Tensor, reward_token: Tensor,

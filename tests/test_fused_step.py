@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import multiprocessing as mp
+import threading
+import time
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -53,18 +58,19 @@ def test_fused_step_runs_on_a_cpu_and_equals_the_step_op_by_op(monkeypatch, kv_d
     kernel = fused_step._craft_step
 
     def counted(*args):
-        calls.append(args[5].dtype)  # the self-attention cache's
+        calls.append((args[5].dtype, args[7], args[8]))  # the self-attention cache's, rows
         return kernel(*args)
 
     monkeypatch.setattr(fused_step, "_craft_step", counted)
     belief = belief_with(**sizes)
+    belief.step_threads = 2  # rows 0-1 in this thread, 2-4 in a worker
     # 270 steps: past the first capacity (256), so the fused step also grows the cache; a
     # per-row clear at 130 puts the rows at different positions
     states, rho, resets = frames(5, 270)
     fused, fused_cache = stepped(belief, "auto", kv_dtype, states, rho, resets, clear_at=130)
-    # every step ran the kernel once, but the one that found the cache full (twice)
-    assert len(calls) == 271 and set(calls) == {np.dtype(np.uint16 if kv_dtype == torch.bfloat16
-                                                         else np.float32)}
+    # every step ran the kernel once per range of rows (a full cache is found before it runs)
+    bits = np.dtype(np.uint16 if kv_dtype == torch.bfloat16 else np.float32)
+    assert len(calls) == 2 * 270 and set(calls) == {(bits, 0, 2), (bits, 2, 5)}
     calls.clear()
     ops, ops_cache = stepped(belief, "ops", kv_dtype, states, rho, resets, clear_at=130)
     assert not calls
@@ -113,8 +119,111 @@ def test_fused_step_refuses_a_context_past_max_context_len():
     assert cache.lengths.tolist() == [8, 8]  # nothing stepped
 
 
-@pytest.mark.parametrize("rows", [1, 3, 4, 5, 9])
-@pytest.mark.parametrize("outputs", [1, 7, 8])
+def test_any_number_of_threads_steps_the_same_beliefs_and_cache():
+    belief = belief_with()
+    states, rho, resets = frames(5, 40)
+    runs = {}
+    for threads in (1, 2, 3, 8):  # 8: more threads than rows, one row each
+        belief.step_threads = threads
+        runs[threads] = stepped(belief, "auto", torch.float32, states, rho, resets,
+                                clear_at=17)
+    (one, one_cache), *others = runs.values()
+    for beliefs, cache in others:
+        # rows of fewer than four go through other blocks of `_affine`: float32 rounding apart
+        torch.testing.assert_close(beliefs, one, rtol=0, atol=1e-5)
+        assert torch.equal(cache.lengths, one_cache.lengths)
+        for a, b in zip(cache.buffers, one_cache.buffers, strict=True):
+            torch.testing.assert_close(a, b, rtol=0, atol=1e-5)
+
+
+def test_a_workers_error_reaches_the_caller_and_leaves_nothing_behind(monkeypatch):
+    belief = belief_with()
+    belief.step_threads = 2
+    states, rho, resets = frames(4, 3)
+    kernel = fused_step._craft_step
+
+    def failing_in_a_worker(*args):
+        if args[7] > 0:  # rows past the caller's range
+            raise RuntimeError("worker failed")
+        return kernel(*args)
+
+    cache = belief.start(4)
+    belief.step(cache, states[:, 0], rho[:, 0], resets[:, 0])
+    monkeypatch.setattr(fused_step, "_craft_step", failing_in_a_worker)
+    with pytest.raises(RuntimeError, match="worker failed"):
+        belief.step(cache, states[:, 1], rho[:, 1], resets[:, 1])
+    monkeypatch.undo()
+    # the next steps collect their own outcomes, not the failed one's
+    mu, std = belief.step(belief.start(4), states[:, 0], rho[:, 0], resets[:, 0])
+    assert torch.equal(mu, torch.zeros(4, 3)) and torch.equal(std, torch.ones(4, 3))
+
+
+def test_steps_from_two_threads_at_once_each_wait_for_their_own_workers(monkeypatch):
+    belief = belief_with()
+    belief.step_threads = 2
+    inputs = [frames(4, 1, seed) for seed in (2, 3)]
+    pointers = [states[:, 0].data_ptr() for states, _, _ in inputs]
+    kernel = fused_step._craft_step
+    events, first_in_a_worker = [], threading.Event()
+
+    def slow(*args):
+        caller = pointers.index(args[0].ctypes.data)
+        if args[7] > 0:  # a worker's rows
+            first_in_a_worker.set()
+            time.sleep(0.2)
+        elif caller == 0:  # the first caller's own rows: it collects after the second's
+            time.sleep(0.5)
+        out = kernel(*args)
+        if args[7] > 0:
+            events.append(("worker done", caller))
+        return out
+
+    monkeypatch.setattr(fused_step, "_craft_step", slow)
+    results = [None, None]
+
+    def run(k: int) -> None:
+        states, rho, resets = inputs[k]
+        results[k] = belief.step(belief.start(4), states[:, 0], rho[:, 0], resets[:, 0])
+        events.append(("returned", k))
+
+    callers = [threading.Thread(target=run, args=(k,)) for k in range(2)]
+    callers[0].start()
+    assert first_in_a_worker.wait(30)
+    callers[1].start()  # while the first caller's worker is busy with its rows
+    for caller in callers:
+        caller.join()
+    for k in range(2):  # no step returned before its own rows were stepped
+        assert events.index(("worker done", k)) < events.index(("returned", k))
+    assert all(torch.equal(mu, torch.zeros(4, 3)) for mu, _ in results)  # the prior
+
+
+def _step_in_a_child(belief, states, rho, resets, results) -> None:
+    results.put(stepped(belief, "auto", None, states, rho, resets)[0].numpy())
+
+
+def test_a_forked_child_steps_with_its_own_workers():
+    # the workers are threads: a fork's child has none of them, and must not wait on them
+    belief = belief_with()
+    belief.step_threads = 2
+    states, rho, resets = frames(4, 12)
+    parent, _ = stepped(belief, "auto", None, states, rho, resets)  # the parent's workers run
+    context = mp.get_context("fork")
+    results = context.Queue()
+    child = context.Process(target=_step_in_a_child, args=(belief, states, rho, resets, results))
+    with warnings.catch_warnings():  # Python's warning that a fork copies no threads
+        warnings.simplefilter("ignore", DeprecationWarning)
+        child.start()
+    try:
+        np.testing.assert_array_equal(results.get(timeout=60), parent.numpy())
+    finally:
+        child.join(30)
+        if child.is_alive():
+            child.kill()
+    assert child.exitcode == 0
+
+
+@pytest.mark.parametrize("rows", [1, 2, 3, 4, 5, 6, 9])
+@pytest.mark.parametrize("outputs", [1, 6, 7, 8])
 def test_affine_equals_a_matmul(rows, outputs):
     g = np.random.default_rng(rows * 10 + outputs)
     x = g.normal(size=(rows, 13)).astype(np.float32)
