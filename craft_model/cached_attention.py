@@ -22,7 +22,7 @@ import numba
 import numpy as np
 import torch
 from numba import types
-from numba.extending import overload
+from numba.extending import intrinsic, overload
 from torch import Tensor
 
 # reassociation lets LLVM vectorise the dot products and sums; no "nnan"/"ninf": the scores
@@ -57,20 +57,30 @@ def _exp_shifted_(scores, length, top, bits):  # pragma: no cover (compiled)
     return total
 
 
-def _as_float32(row, bits, widened):  # pragma: no cover (numba's overload below)
-    """A cache row (hd,) as float32: the row itself, or its bfloat16 bits widened into
-    `widened`, the float32 view of `bits`."""
+@intrinsic
+def _bfloat16_bits_as_float32(typingctx, bits):  # pragma: no cover (compiled)
+    """A bfloat16's bits (uint16) as the float32 they are the upper half of: widened, shifted
+    and reinterpreted in registers, so that LLVM vectorises a loop of them (a store of the
+    widened bits and a load of their float32 view cost 10-15% of a bfloat16 attention)."""
+    if bits != types.uint16:
+        return None
+
+    def codegen(context, builder, signature, args):
+        wide = builder.zext(args[0], context.get_value_type(types.uint32))
+        upper = builder.shl(wide, context.get_constant(types.uint32, 16))
+        return builder.bitcast(upper, context.get_value_type(types.float32))
+    return types.float32(types.uint16), codegen
 
 
-@overload(_as_float32, inline="always")
-def _as_float32_for(row, bits, widened):  # pragma: no cover (compiled)
+def _element(row, j):  # pragma: no cover (numba's overload below)
+    """A cache row's element j as float32: float32 as it is, bfloat16 (its bits) widened."""
+
+
+@overload(_element, inline="always")
+def _element_for(row, j):  # pragma: no cover (compiled)
     if row.dtype == types.uint16:
-        def widen(row, bits, widened):
-            for j in range(row.shape[0]):
-                bits[j] = np.uint32(row[j]) << 16  # bfloat16 is float32's upper half
-            return widened
-        return widen
-    return lambda row, bits, widened: row
+        return lambda row, j: _bfloat16_bits_as_float32(row[j])
+    return lambda row, j: row[j]
 
 
 @numba.njit(fastmath=_FAST, nogil=True, cache=True)
@@ -80,27 +90,25 @@ def _attend(q, kv, lengths, heads, scale, out):  # pragma: no cover (compiled)
     n_rows, hd = q.shape
     scores = np.empty(kv.shape[2], np.float32)
     exp_bits = np.empty(kv.shape[2], np.int32)
-    bits = np.empty(hd, np.uint32)
-    widened = bits.view(np.float32)
     acc = np.empty(hd, np.float32)
     for n in range(n_rows):
         length = lengths[n // heads]
         qn, keys, values = q[n], kv[n, 0], kv[n, 1]
         top = np.float32(-3.0e38)
         for t in range(length):
-            key = _as_float32(keys[t], bits, widened)
+            key = keys[t]
             s = np.float32(0.0)
             for j in range(hd):
-                s += qn[j] * key[j]
+                s += qn[j] * _element(key, j)
             s *= scale
             scores[t] = s
             top = max(top, s)
         total = _exp_shifted_(scores, length, top, exp_bits)
         acc[:] = 0.0
         for t in range(length):
-            p, value = scores[t], _as_float32(values[t], bits, widened)
+            p, value = scores[t], values[t]
             for j in range(hd):
-                acc[j] += p * value[j]
+                acc[j] += p * _element(value, j)
         inv = np.float32(1.0) / total if length > 0 else np.float32(0.0)
         for j in range(hd):
             out[n, j] = acc[j] * inv
