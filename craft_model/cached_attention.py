@@ -83,6 +83,9 @@ def _element_for(row, j):  # pragma: no cover (compiled)
     return lambda row, j: row[j]
 
 
+# `fused_step._craft_step` compiles this kernel into its own, and numba's disk cache keys a
+# kernel by its own file only: after editing this one, touch fused_step.py (or remove its
+# __pycache__/*.nbi) so that the fused step is compiled again
 @numba.njit(fastmath=_FAST, nogil=True, cache=True)
 def _attend(q, kv, lengths, heads, scale, out):  # pragma: no cover (compiled)
     # q (N, hd) float32, kv (N, 2, C, hd) float32 or uint16 (the bits of bfloat16), lengths
