@@ -285,7 +285,8 @@ def _craft_step(states, rewards, resets, pos, W, self_kv, cross_kv, lo, hi, head
     # cache's buffers, (nb, 2Bt, H, 2, C, hd) and (nb, Bt, H, 2, C, hd), float32 or uint16
     # (bfloat16's bits); mu, std (Bt, L) <- the belief. Rows are independent, so that
     # threads may step disjoint ranges at once. Returns 0, or, having changed nothing, the
-    # slots the buffers would need for a row whose position is past them.
+    # slots the buffers would need for a row whose position is past them (a guard against
+    # writing past them: `FusedStep` checks every row before any range steps).
     Bt = cross_kv.shape[1]
     states, rewards, resets, pos = states[lo:hi], rewards[lo:hi], resets[lo:hi], pos[lo:hi]
     mu, std = mu[lo:hi], std[lo:hi]
