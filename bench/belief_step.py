@@ -37,6 +37,7 @@ import time
 import torch
 
 from craft_model import arrival_rewards, build_belief
+from pipelines.rl.rollout import torch_threads
 
 
 def sync(device: torch.device) -> None:
@@ -171,7 +172,7 @@ def main() -> None:
             for kernel, graphs in itertools.product(args.kernel, args.step_graphs)
             for threads in (args.step_threads if kernel == "auto" and fused else [None])
             for batch, kv in itertools.product(args.batch, args.kv_dtype)]
-    torch_threads = torch.get_num_threads()
+    default_threads = torch.get_num_threads()
     for kernel, graphs, threads, batch, kv in runs:
         belief.step_kernel, belief.step_graphs, belief.step_threads = kernel, graphs, threads
         tag = f"{kernel:>6} {graphs:>6} {threads or '-':>3} {kv:>8} {batch:>5}"
@@ -188,17 +189,15 @@ def main() -> None:
                 cache.lengths.fill_(T - 1)
 
             step_s = median_time(step, device, args.repeats, rewind)
-            torch.set_num_threads(threads or torch_threads)
-            floor_s, nbytes = floor_seconds(cache, T, device, args.repeats)
-            torch.set_num_threads(torch_threads)
+            with torch_threads(threads or default_threads):
+                floor_s, nbytes = floor_seconds(cache, T, device, args.repeats)
             results[kernel, graphs, threads, batch, kv, T] = step_s
             print(f"{tag} {T:>6} {step_s * 1e3:>8.3f} {floor_s * 1e3:>9.3f} "
                   f"{nbytes / 1e6:>8.1f} {step_s / floor_s:>10.2f}")
         if 2 in args.contexts:
             fixed = results[kernel, graphs, threads, batch, kv, 2]
-            torch.set_num_threads(threads or torch_threads)
-            floor_s, nbytes = weights_floor_seconds(belief, batch, device, args.repeats)
-            torch.set_num_threads(torch_threads)
+            with torch_threads(threads or default_threads):
+                floor_s, nbytes = weights_floor_seconds(belief, batch, device, args.repeats)
             print(f"{tag}  fixed part (step at T = 2): "
                   f"{fixed * 1e3:.3f} ms; its floor, the step's {nbytes / 1e6:.1f} MB of "
                   f"weights read by one matmul or mv: {floor_s * 1e3:.3f} ms "

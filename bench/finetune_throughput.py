@@ -178,7 +178,8 @@ def env_only(args) -> float:
 def belief_step_seconds(args, step_threads: int | None = None) -> tuple[float, str]:
     """Seconds per vector step of the frozen CRAFT belief alone over one meta-episode of
     ``num_envs`` rows (states drawn at random: the cost does not depend on the values), its
-    cache in the dtype ``auto`` chooses, and that dtype."""
+    cache in the dtype ``auto`` chooses, its step on ``step_threads`` threads (None: the
+    default), and that dtype."""
     from craft_model import build_belief
     from pipelines.rl.rollout import BeliefTracker, kv_dtype, kv_dtype_name, torch_threads
 

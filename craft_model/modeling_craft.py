@@ -165,11 +165,11 @@ class CraftCache(BeliefCache):
     blocks on the first axis: `self_kv` (n_blocks, 2, B, n_heads, 2, capacity, head_dim)
     holds the self-attention blocks' keys and values (fifth axis) of the state and reward
     streams (second axis); `cross_kv` (n_blocks, B, n_heads, 2, capacity, head_dim) those of
-    the cross-attention blocks. Each head's keys and values sit
-    together, as the CPU's fused step reads them. Row b holds its context at slots
-    0..lengths[b]-1; slots beyond are stale and masked. Capacity starts at 256 and doubles (or
-    `CraftBelief.reserve`), up to max_context_len; a step writes its token in place and attends
-    to a slice of the buffers, so it copies no cache."""
+    the cross-attention blocks. Each head's keys and values sit together, as the CPU's fused
+    step reads them. Row b holds its context at slots 0..lengths[b]-1; slots beyond are stale
+    and masked. Capacity starts at 256 and doubles (or `CraftBelief.reserve`), up to
+    max_context_len; a step writes its token in place and attends to a slice of the buffers,
+    so it copies no cache."""
 
     self_kv: Tensor
     cross_kv: Tensor
