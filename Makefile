@@ -38,8 +38,11 @@ $(STAMP): pyproject.toml
 lint: $(STAMP)
 	$(VENV)/bin/ruff check craft_data craft_model pipelines cli tests bench
 
+# Whole test files on TEST_WORKERS processes (pytest-xdist), in the order conftest.py gives
+# them (the slowest first, so that the workers finish together); TEST_WORKERS=0: one process.
+TEST_WORKERS ?= 2
 test: $(STAMP) lint
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
 
 # The whole pipeline at a small scale: collect, pretrain, finetune (belief frozen), evaluate,
 # plot. Each step resumes (or is skipped) when its output is there already.

@@ -17,6 +17,23 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 
 
+# The files that take longest (20-100 s each on 2 cores), slowest first. `make test` hands whole
+# files to two pytest-xdist workers in collection order; a slow file handed out last would run
+# alone at the end.
+SLOW_FILES = ("test_ray.py", "test_resume.py", "test_relabel.py", "test_evaluate.py",
+              "test_collect.py", "test_plot.py", "test_finetune.py", "test_distributed.py",
+              "test_oracle.py", "test_belief_model.py", "test_rollout.py")
+
+
+def pytest_collection_modifyitems(items: list) -> None:
+    """The files of ``SLOW_FILES`` first, in its order; every other file after them, as
+    collected. Tests inside a file keep their order."""
+    def rank(item) -> int:
+        name = item.path.name
+        return SLOW_FILES.index(name) if name in SLOW_FILES else len(SLOW_FILES)
+    items.sort(key=rank)  # stable
+
+
 @pytest.fixture(autouse=True)
 def one_thread():
     """Tiny models run fastest on one thread, and then do not fight other processes for cores."""

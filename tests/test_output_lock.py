@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import REPO, invoke_craft, run_craft
+from conftest import REPO, invoke_craft
 
 from pipelines.info import dataset_info
 from pipelines.output_lock import lock_path, output_lock
@@ -60,7 +60,8 @@ def test_second_collect_is_refused_and_kill_9_then_resume_works(tmp_path):
         os.kill(first.pid, signal.SIGKILL)  # the kernel drops its lock with it
         first.wait()
         assert lock_path(out).exists()  # the file stays behind, unlocked
-        run_craft("collect", out, *FLAGS, "--resume")
+        resumed = invoke_craft("collect", out, *FLAGS, "--resume")
+        assert resumed.exit_code == 0, resumed.output
     finally:
         with contextlib.suppress(ProcessLookupError):  # its orphaned workers, if any
             os.killpg(first.pid, signal.SIGKILL)

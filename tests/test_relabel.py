@@ -13,7 +13,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from conftest import craft_killed_when, invoke_craft, run_craft
+from conftest import craft_killed_when, invoke_craft
 from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 from test_resume import dataset_contents
 
@@ -139,7 +139,8 @@ def test_a_killed_relabelled_collection_resumes_to_the_uninterrupted_one(relabel
     # killed past the first meta-episode's commit, before the last
     with craft_killed_when(["collect", out, *flags], out, lambda o: any(
             (o / ".craft" / "commits").glob("00000[12]/manifest.json"))):
-        run_craft("collect", out, *flags, "--resume")
+        resumed = invoke_craft("collect", out, *flags, "--resume")
+        assert resumed.exit_code == 0, resumed.output
     assert not (out / ".craft").exists()
     assert dataset_contents(out) == dataset_contents(relabelled)
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
-from conftest import craft_killed_when, run_craft
+from conftest import craft_killed_when, invoke_craft
 
 from pipelines.collect import CollectConfig, collect
 
@@ -65,11 +65,13 @@ def test_kill_then_resume_gives_the_uninterrupted_dataset(tmp_path, reference, p
     out = tmp_path / "ds"
     with craft_killed_when(["collect", out, *FLAGS], out,
                            lambda o: o.exists() and KILL_POINTS[point](o)):
-        info = run_craft("info", out)
+        # the kill needs a fresh process; what follows runs the same commands in this one
+        info = invoke_craft("info", out)
         assert "collection incomplete" in info.stdout
         assert "--resume" in info.stdout and "reach-v3" in info.stdout
-        assert json.loads(run_craft("info", out, "--json").stdout)["complete"] is False
+        assert json.loads(invoke_craft("info", out, "--json").stdout)["complete"] is False
 
-        run_craft("collect", out, *FLAGS, "--resume")
+        resumed = invoke_craft("collect", out, *FLAGS, "--resume")
+        assert resumed.exit_code == 0, resumed.output
     assert not (out / ".craft").exists()
     assert dataset_contents(out) == dataset_contents(reference)

@@ -32,7 +32,9 @@ def test_ml10_has_its_15_tasks_and_splits(ml10):
 
 
 def test_scripted_policy_with_the_true_goal_solves_every_ml10_task(ml10):
-    failed = [t.name for t in ml10 if not run_meta_episode(spec_for(t))["next.success"].any()]
+    # 150 steps of the 500: each of these scripted policies first succeeds by step 105
+    failed = [t.name for t in ml10
+              if not run_meta_episode(spec_for(t, max_steps=150))["next.success"].any()]
     assert failed == []
 
 
