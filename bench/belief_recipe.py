@@ -57,6 +57,8 @@ SETTINGS: dict[str, tuple[str, list[str]]] = {
     "recipe-lr1e-4": ("craft", ["--lr", "1e-4"]),
     "recipe-lr3e-5": ("craft", ["--lr", "3e-5"]),
     "recipe-2blocks": ("craft", ["--lr", "3e-4", "--model", "n_blocks=2"]),
+    # a 16-dimensional latent instead of the paper's 5 (what ML-10's task identity needed)
+    "recipe-lr1e-4-latent16": ("craft", ["--lr", "1e-4", "--model", "latent_dim=16"]),
     "recipe-warmup": ("craft", [*AT_PAPER_LR, "--lr-warmup", "100"]),
     "recipe-lr3e-4-warmup": ("craft", ["--lr", "3e-4", "--lr-warmup", "100"]),
     "recipe-joint": ("craft", [*AT_PAPER_LR, "--model", "cross_kv=joint"]),
@@ -69,6 +71,7 @@ SETTINGS: dict[str, tuple[str, list[str]]] = {
     "gru-recipe-lr3e-4": ("gru", ["--lr", "3e-4"]),
     "gru-recipe-lr1e-4": ("gru", ["--lr", "1e-4"]),
     "gru-recipe-lr3e-3": ("gru", ["--lr", "3e-3"]),
+    "gru-recipe-latent16": ("gru", ["--model", "latent_dim=16"]),
     # privileged goal supervision (--goal-weight): the belief also decodes the training
     # variations' hidden goal, weighted as the reward term
     "recipe-goal10": ("craft", ["--goal-weight", "10"]),
