@@ -11,6 +11,7 @@ import torch
 from conftest import invoke_craft, tiny_sizes
 
 from craft_data.benchmarks import load_benchmark
+from craft_data.rollout import MetaEpisodeSpec, run_meta_episode
 from craft_data.vector_env import Assignment, MetaVectorEnv
 from craft_model import build_belief, save_belief
 from pipelines.rl.checkpoints import load_policy
@@ -103,15 +104,30 @@ def test_scripted_agent_beats_random(tmp_path):
     assert scripted["total"]["return"] > random["total"]["return"]
 
 
-
 def test_scripted_agent_solves_every_ml10_task(tmp_path):
     # 120 steps, not 500: on these variations the scripted policies first succeed by step 105
     report = evaluate(EvaluateConfig(out=tmp_path / "ml10", agent="scripted", benchmark="ML10",
                                      split="all", variations=2, episodes_per_meta=1,
                                      max_steps=120, workers=2, device="cpu",
                                      show_progress=False))
-    assert len(report["tasks"]) == 15
+    ml10 = load_benchmark("ML10", "all", 2, 0)  # the evaluation's own (cached): its 15 tasks
+    assert [t.name for t in ml10 if t.split == "train"] == list(ML10_TRAIN)
+    assert [t.name for t in ml10 if t.split == "test"] == list(ML10_TEST)
+    assert all(len(t.variations) == 2 for t in ml10)
+    assert {k: v["split"] for k, v in report["tasks"].items()} == {t.name: t.split for t in ml10}
     assert {k: v["success"] for k, v in report["tasks"].items() if v["success"] < 0.95} == {}
+
+
+def test_collections_scripted_meta_episodes_solve_every_ml10_task():
+    """`craft collect`'s path (run_meta_episode), not the evaluation's vector env: 150 steps
+    of the 500, since each scripted policy first succeeds by step 105. The benchmark is the
+    one the test above built (cached in this process)."""
+    failed = [t.name for t in load_benchmark("ML10", "all", 2, 0) if not run_meta_episode(
+        MetaEpisodeSpec(index=0, task_name=t.name, variation_index=0, meta_episode=0,
+                        task=t.variations[0], episodes=1, max_steps=150, noise=0.0,
+                        policy="scripted", seed=0))["next.success"].any()]
+    assert failed == []
+
 
 ML10_TRAIN = ("reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-close-v3",
               "button-press-topdown-v3", "peg-insert-side-v3", "window-open-v3", "sweep-v3",

@@ -17,29 +17,14 @@ def spec_for(task, variation=0, meta=0, **kw) -> MetaEpisodeSpec:
 
 
 @pytest.fixture(scope="module")
-def ml10():
-    return load_benchmark("ML10", "all", 2, 0)
+def tasks():
+    """reach-v3 and push-v3, 2 variations each. ML-10's 15 tasks, their splits and the scripted
+    policies' success on each are tested on the evaluation's ML-10 (``test_evaluate.py``)."""
+    return (*load_benchmark("reach-v3", "train", 2, 0), *load_benchmark("push-v3", "train", 2, 0))
 
 
-def test_ml10_has_its_15_tasks_and_splits(ml10):
-    assert [t.name for t in ml10 if t.split == "train"] == [
-        "reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-close-v3",
-        "button-press-topdown-v3", "peg-insert-side-v3", "window-open-v3", "sweep-v3",
-        "basketball-v3"]
-    assert [t.name for t in ml10 if t.split == "test"] == [
-        "drawer-open-v3", "door-close-v3", "shelf-place-v3", "sweep-into-v3", "lever-pull-v3"]
-    assert all(len(t.variations) == 2 for t in ml10)
-
-
-def test_scripted_policy_with_the_true_goal_solves_every_ml10_task(ml10):
-    # 150 steps of the 500: each of these scripted policies first succeeds by step 105
-    failed = [t.name for t in ml10
-              if not run_meta_episode(spec_for(t, max_steps=150))["next.success"].any()]
-    assert failed == []
-
-
-def test_a_meta_episode_depends_only_on_its_spec(ml10):
-    reach, push = ml10[0], ml10[1]
+def test_a_meta_episode_depends_only_on_its_spec(tasks):
+    reach, push = tasks
     first = run_meta_episode(spec_for(reach, 1, episodes=2, max_steps=50, noise=0.3))
     run_meta_episode(spec_for(push, 0, max_steps=50))  # the cached env is used in between
     again = run_meta_episode(spec_for(reach, 1, episodes=2, max_steps=50, noise=0.3))
@@ -49,7 +34,7 @@ def test_a_meta_episode_depends_only_on_its_spec(ml10):
     assert not np.array_equal(first["action"], other_seed["action"])
 
 
-def test_variations_differ_in_their_hidden_goal(ml10):
-    goals = [run_meta_episode(spec_for(ml10[0], v, max_steps=5))["observation.goal"][0]
+def test_variations_differ_in_their_hidden_goal(tasks):
+    goals = [run_meta_episode(spec_for(tasks[0], v, max_steps=5))["observation.goal"][0]
              for v in range(2)]
     assert np.linalg.norm(goals[0] - goals[1]) > 1e-3
