@@ -45,10 +45,11 @@ test: $(STAMP) lint
 	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
 
 # The whole pipeline at a small scale: collect, pretrain, finetune (belief frozen), evaluate,
-# plot. Each step resumes (or is skipped) when its output is there already.
+# plot. Each step resumes (or is skipped) when its output is there already. One relabel per
+# frame (2 variations per task), so pretraining takes the recipe: relabelled views and the goal.
 demo: $(STAMP)
 	$(VENV)/bin/craft collect $(DEMO)/ml10 --benchmark ML10 --variations 2 --meta-episodes 1 \
-	  --episodes-per-meta 2 --max-steps 500 --workers 2 --seed 0 --resume
+	  --episodes-per-meta 2 --max-steps 500 --relabel 1 --workers 2 --seed 0 --resume
 	$(VENV)/bin/craft info $(DEMO)/ml10
 	$(VENV)/bin/craft pretrain $(DEMO)/ml10 --out $(DEMO)/pretrain --belief craft --steps 60 \
 	  --batch-size 4 --checkpoint-every 30 --seed 0 --resume

@@ -80,6 +80,20 @@ SETTINGS: dict[str, tuple[str, list[str]]] = {
     # rewards, since its states are shared with 4 other goals
     "recipe-relabel-goal10": ("craft", ["--relabel", "--goal-weight", "10"]),
     "gru-recipe-relabel-goal10": ("gru", ["--relabel", "--goal-weight", "10"]),
+    # ... and one change more: a 16-dimensional latent; for CRAFT, also keys and values read
+    # from states and rewards together, so that a head can look where rewards were high
+    "recipe-relabel-goal10-latent16": ("craft", ["--relabel", "--goal-weight", "10", "--model",
+                                                 "latent_dim=16"]),
+    "gru-recipe-relabel-goal10-latent16": ("gru", ["--relabel", "--goal-weight", "10",
+                                                   "--model", "latent_dim=16"]),
+    "recipe-relabel-goal10-joint": ("craft", ["--relabel", "--goal-weight", "10", "--model",
+                                              "cross_kv=joint"]),
+    "recipe-relabel-goal10-joint-norope": ("craft", ["--relabel", "--goal-weight", "10",
+                                                     "--model", "cross_kv=joint", "--model",
+                                                     "cross_rope=false"]),
+    "recipe-relabel-goal10-joint-lr3e-4": ("craft", ["--relabel", "--goal-weight", "10",
+                                                     "--model", "cross_kv=joint", "--lr", "3e-4",
+                                                     "--lr-warmup", "100"]),
     "varibad": ("varibad", ["--recipe", "paper"]),
     "varibad-recipe": ("varibad", []),
 }
@@ -96,6 +110,10 @@ def run_setting(name: str, args: argparse.Namespace) -> dict:
     belief, flags = SETTINGS[name]
     craft = [sys.executable, "-m", "cli.main"]
     env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
+    # each row as it ran: no relabels and no goal supervision unless its flags name them (craft
+    # pretrain's defaults turn both on where the collections carry relabels)
+    flags = [*flags, *([] if "--relabel" in flags else ["--no-relabel"]),
+             *([] if "--goal-weight" in flags else ["--goal-weight", "0"])]
     tick = time.perf_counter()
     if not (run / "eval.json").exists():
         subprocess.run([*craft, "pretrain", *map(str, args.train), "--out", str(run),

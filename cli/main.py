@@ -207,13 +207,16 @@ def pretrain(
         help="Contexts per update (per process under torchrun).")] = 10,
     context_len: Annotated[int | None, typer.Option(
         help="Tokens per training window (default: a whole meta-episode).")] = None,
-    relabel: Annotated[bool, typer.Option(
+    relabel: Annotated[bool | None, typer.Option(
+        "--relabel/--no-relabel",
         help="Also train on each meta-episode's relabelled rewards (datasets of craft collect "
-             "--relabel K): 1 + K contexts from the same states.")] = False,
-    goal_weight: Annotated[float, typer.Option(
+             "--relabel K): 1 + K contexts from the same states. Default: on under --recipe "
+             "goal where every dataset has them.")] = None,
+    goal_weight: Annotated[float | None, typer.Option(
         help="Also decode each context's hidden goal (observation.goal, privileged, in every "
              "dataset) from the belief, with this weight (0: unsupervised, the paper). Only "
-             "pretraining reads goals.")] = 0.0,
+             "pretraining reads goals. Default: 10 where the relabels are on and every "
+             "dataset has the goal, else 0.")] = None,
     lr: Annotated[float | None, typer.Option(
         help="Adam learning rate (default: 1e-4 for craft under --recipe goal, else 1e-3, the "
              "paper's).")] = None,
@@ -267,7 +270,9 @@ def pretrain(
     from pipelines.distributed import is_main_process
 
     if is_main_process():  # under torchrun, rank 0 speaks for all
-        typer.echo(f"run in {run}: checkpoints/last, metrics.jsonl, eval.json")
+        typer.echo(f"run in {run}: checkpoints/last, metrics.jsonl, eval.json (relabelled "
+                   f"views {'on' if config.relabel else 'off'}, goal weight "
+                   f"{config.goal_weight:g})")
 
 
 @app.command()

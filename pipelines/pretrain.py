@@ -31,7 +31,7 @@ from craft_data.contexts import (
     load_contexts,
     sample_windows,
 )
-from craft_data.features import OBS_GOAL, OBS_STATE, REWARD
+from craft_data.features import OBS_GOAL, OBS_STATE, REWARD, REWARD_RELABEL
 from craft_data.frames import read_info, read_tasks
 from craft_data.hub import resolve_dataset
 from craft_model import (
@@ -80,6 +80,11 @@ PAPER_LR = 1e-3  # the belief's Adam step size in the paper's table
 # pretraining seeds, and its attention no longer collapses onto a few slots; the GRU did best
 # at 1e-3 (docs/belief_recipe.md). VariBAD and craft-sd were not measured: the paper's.
 RECIPE_LR: dict[str, dict[str, float]] = {"goal": {"craft": 1e-4}}
+# Under "goal", where the data allow it (relabelled rewards and the hidden goal in every dataset,
+# as `craft collect --relabel K` writes them), the recipe also trains on the relabelled views
+# and decodes each context's goal with this weight: together they gave the best carry-over of a
+# held-out goal, on scripted and on random-policy meta-episodes (docs/belief_recipe.md).
+RECIPE_GOAL_WEIGHT = 10.0
 
 
 def default_lr(recipe: str, belief: str) -> float:
@@ -95,8 +100,9 @@ class PretrainConfig:
     steps: int = 2000  # optimiser updates
     batch_size: int = 10  # contexts per update (per process under torchrun)
     context_len: int | None = None  # tokens per window; None: a whole meta-episode
-    # also train on each context's relabelled views (datasets of craft collect --relabel K)
-    relabel: bool = False
+    # also train on each context's relabelled views (datasets of craft collect --relabel K);
+    # None: on under --recipe goal where every dataset has them (resolve_data_defaults)
+    relabel: bool | None = None
     lr: float | None = None  # Adam; None: the recipe's for the model type (default_lr)
     # updates over which the step size rises linearly to lr (0: constant from the first, as the
     # paper); a transformer's attention can collapse onto a few slots under early large steps
@@ -118,8 +124,9 @@ class PretrainConfig:
     recipe: str = "goal"  # a key of RECIPES: "goal" (the measured recipe) or "paper"
     # > 0: also decode each context's hidden goal (observation.goal, privileged, in every
     # dataset) from the belief, with this weight beside the reward term's beta_reward (the
-    # belief's beta_goal); nothing at finetune or evaluate time reads a goal. 0: unsupervised
-    goal_weight: float = 0.0
+    # belief's beta_goal); nothing at finetune or evaluate time reads a goal. 0: unsupervised;
+    # None: RECIPE_GOAL_WEIGHT where the relabels are on and every dataset has the goal, else 0
+    goal_weight: float | None = None
     show_progress: bool = True
 
     def __post_init__(self) -> None:
@@ -138,9 +145,9 @@ class PretrainConfig:
             self.lr = default_lr(self.recipe, self.belief)
         if not self.lr > 0:
             raise ValueError(f"--lr must be positive, got {self.lr}")
-        if not self.goal_weight >= 0:
+        if self.goal_weight is not None and not self.goal_weight >= 0:
             raise ValueError(f"--goal-weight must be >= 0, got {self.goal_weight}")
-        if self.goal_weight > 0 and "beta_goal" in self.model:
+        if self.goal_weight and "beta_goal" in self.model:
             raise ValueError("give the goal's weight once: --goal-weight or --model beta_goal=")
         if self.lr_warmup < 0:
             raise ValueError(f"--lr-warmup must be >= 0 updates, got {self.lr_warmup}")
@@ -157,6 +164,34 @@ class PretrainConfig:
         d["out"] = str(self.out)
         d.pop("show_progress")
         return d
+
+
+def resolve_data_defaults(config: PretrainConfig) -> None:
+    """Fill ``relabel`` and ``goal_weight`` where they were left to the recipe (None), in place.
+
+    A resumed run keeps what it was trained with. A new run under ``--recipe goal`` trains on the
+    relabelled views where every dataset carries them (and the rewards are ``next.reward``,
+    theirs), and then decodes the goal with ``RECIPE_GOAL_WEIGHT`` where every dataset carries
+    it too and ``--model beta_goal=`` does not set the weight; otherwise neither. ``--recipe
+    paper`` is the paper's ELBO: neither."""
+    if config.relabel is not None and config.goal_weight is not None:
+        return
+    saved = config.out / "config.json"
+    if config.resume and last_checkpoint(config.out) is not None and saved.exists():
+        trained = {**RESUME_BEFORE, **json.loads(saved.read_text())}
+        relabel, goal_weight = trained["relabel"], trained["goal_weight"]
+    else:
+        features = [read_info(resolve_dataset(d))["features"] for d in config.datasets]
+        relabel = (config.recipe == "goal" and config.reward_key == REWARD
+                   and all(REWARD_RELABEL in f for f in features))
+        if config.relabel is not None:
+            relabel = config.relabel
+        goal_weight = (RECIPE_GOAL_WEIGHT if relabel and "beta_goal" not in config.model
+                       and all(OBS_GOAL in f for f in features) else 0.0)
+    if config.relabel is None:
+        config.relabel = relabel
+    if config.goal_weight is None:
+        config.goal_weight = goal_weight
 
 
 # -- data ----------------------------------------------------------------------------------------
@@ -357,6 +392,7 @@ def pretrain(config: PretrainConfig) -> Path:
 def _pretrain(config: PretrainConfig, ranks: Ranks, device: torch.device) -> Path:
     run = config.out
     refuse_existing(run, config.resume)
+    resolve_data_defaults(config)
     prepared = prepare_data(config)
     torch.manual_seed(config.seed)  # the initial weights: the same on every rank
     rng = ranks.numpy_rng(config.seed)

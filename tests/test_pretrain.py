@@ -206,7 +206,8 @@ def test_the_step_size_defaults_to_the_recipes_for_the_model_type(tmp_path):
 
 def test_a_run_from_before_the_recipe_resumes_as_the_paper_elbo_it_was(tmp_path):
     """Settings added since a run began (recipe, relabel) read as what they meant then."""
-    config = PretrainConfig(datasets=["d"], out=tmp_path, recipe="paper", decode="next")
+    config = PretrainConfig(datasets=["d"], out=tmp_path, recipe="paper", decode="next",
+                            relabel=False, goal_weight=0.0)
     old = {k: v for k, v in config.to_json().items() if k not in ("recipe", "relabel")}
     (tmp_path / "config.json").write_text(json.dumps(old))
     check_same_settings(tmp_path, config.to_json(), RESUME_IDENTITY, RESUME_BEFORE)

@@ -22,7 +22,13 @@ from craft_data.contexts import load_contexts, sample_windows
 from craft_data.frames import data_files, read_columns, read_info
 from craft_data.lerobot_io import RELABEL_COLUMNS
 from pipelines.collect import CollectConfig, collect
-from pipelines.pretrain import PretrainConfig, prepare_data, pretrain
+from pipelines.pretrain import (
+    RECIPE_GOAL_WEIGHT,
+    PretrainConfig,
+    prepare_data,
+    pretrain,
+    resolve_data_defaults,
+)
 
 # 3 variations of reach-v3, 2 relabels each: every other variation of the task
 REACH = dict(benchmark="reach-v3", split="train", variations=3, meta_episodes=1,
@@ -225,6 +231,50 @@ def test_pretrain_relabel_runs_records_and_refuses(relabelled, tmp_path):
                           "--device", "cpu")
     assert result.exit_code == 2 and "no relabelled rewards" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.stderr
+
+
+def test_the_recipe_takes_relabels_and_the_goal_where_every_dataset_has_them(relabelled,
+                                                                             tmp_path):
+    """Left to the recipe, --relabel and --goal-weight follow the data; a resumed run keeps
+    what it was trained with, whatever its data would give now."""
+    plain = tmp_path / "plain"
+    collect(CollectConfig(out=plain, benchmark="reach-v3", split="train", variations=2,
+                          episodes_per_meta=1, max_steps=4, workers=1), show_progress=False)
+
+    def resolved(datasets, **kw) -> tuple:
+        config = PretrainConfig(datasets=[str(d) for d in datasets], out=tmp_path / "x", **kw)
+        resolve_data_defaults(config)
+        return config.relabel, config.goal_weight
+
+    assert resolved([relabelled]) == (True, RECIPE_GOAL_WEIGHT)
+    assert resolved([relabelled, plain]) == (False, 0.0)  # one dataset without relabels
+    assert resolved([plain]) == (False, 0.0)
+    assert resolved([relabelled], recipe="paper") == (False, 0.0)
+    assert resolved([relabelled], goal_weight=2.0) == (True, 2.0)
+    assert resolved([relabelled], relabel=False) == (False, 0.0)
+    assert resolved([relabelled], model={"beta_goal": 3.0}) == (True, 0.0)
+    assert resolved([relabelled], reward_key="observation.reward") == (False, 0.0)
+
+    run = tmp_path / "run"
+    flags = ["--out", run, "--steps", 2, "--batch-size", 2, "--context-len", 40,
+             "--checkpoint-every", 2, "--val-fraction", 0.34, "--device", "cpu", "--quiet",
+             *[x for k, v in TINY.items() for x in ("--model", f"{k}={v}")]]
+    result = invoke_craft("pretrain", relabelled, *flags)
+    assert result.exit_code == 0, result.output
+    assert "relabelled views on, goal weight 10" in result.stdout
+    config = json.loads((run / "config.json").read_text())
+    assert config["relabel"] is True and config["goal_weight"] == RECIPE_GOAL_WEIGHT
+    assert config["data"]["train_views"] == 4 and config["model_config"]["beta_goal"] == 10
+    # trained without them: resumed with the defaults, it goes on without them
+    off = tmp_path / "off"
+    first = invoke_craft("pretrain", relabelled, *flags[:1], off, *flags[2:], "--no-relabel")
+    assert first.exit_code == 0, first.output
+    steps = flags.index("--steps") + 1
+    more = [*flags[:1], off, *flags[2:steps], 4, *flags[steps + 1:], "--resume"]
+    resumed = invoke_craft("pretrain", relabelled, *more)
+    assert resumed.exit_code == 0, resumed.output
+    assert "relabelled views off, goal weight 0" in resumed.stdout
+    assert json.loads((off / "config.json").read_text())["relabel"] is False
 
 
 def test_datasets_with_other_relabel_counts_mix(relabelled, tmp_path):
