@@ -182,10 +182,9 @@ def resolve_data_defaults(config: PretrainConfig) -> None:
         relabel, goal_weight = trained["relabel"], trained["goal_weight"]
     else:
         features = [read_info(resolve_dataset(d))["features"] for d in config.datasets]
-        relabel = (config.recipe == "goal" and config.reward_key == REWARD
-                   and all(REWARD_RELABEL in f for f in features))
-        if config.relabel is not None:
-            relabel = config.relabel
+        relabel = config.relabel if config.relabel is not None else (
+            config.recipe == "goal" and config.reward_key == REWARD
+            and all(REWARD_RELABEL in f for f in features))
         goal_weight = (RECIPE_GOAL_WEIGHT if relabel and "beta_goal" not in config.model
                        and all(OBS_GOAL in f for f in features) else 0.0)
     if config.relabel is None:

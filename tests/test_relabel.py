@@ -255,11 +255,14 @@ def test_the_recipe_takes_relabels_and_the_goal_where_every_dataset_has_them(rel
     assert resolved([relabelled], model={"beta_goal": 3.0}) == (True, 0.0)
     assert resolved([relabelled], reward_key="observation.reward") == (False, 0.0)
 
+    def tiny_pretrain(out, steps: int, *extra):
+        return invoke_craft("pretrain", relabelled, "--out", out, "--steps", steps,
+                            "--batch-size", 2, "--context-len", 40, "--checkpoint-every", 2,
+                            "--val-fraction", 0.34, "--device", "cpu", "--quiet", *extra,
+                            *[x for k, v in TINY.items() for x in ("--model", f"{k}={v}")])
+
     run = tmp_path / "run"
-    flags = ["--out", run, "--steps", 2, "--batch-size", 2, "--context-len", 40,
-             "--checkpoint-every", 2, "--val-fraction", 0.34, "--device", "cpu", "--quiet",
-             *[x for k, v in TINY.items() for x in ("--model", f"{k}={v}")]]
-    result = invoke_craft("pretrain", relabelled, *flags)
+    result = tiny_pretrain(run, 2)
     assert result.exit_code == 0, result.output
     assert "relabelled views on, goal weight 10" in result.stdout
     config = json.loads((run / "config.json").read_text())
@@ -267,11 +270,9 @@ def test_the_recipe_takes_relabels_and_the_goal_where_every_dataset_has_them(rel
     assert config["data"]["train_views"] == 4 and config["model_config"]["beta_goal"] == 10
     # trained without them: resumed with the defaults, it goes on without them
     off = tmp_path / "off"
-    first = invoke_craft("pretrain", relabelled, *flags[:1], off, *flags[2:], "--no-relabel")
+    first = tiny_pretrain(off, 2, "--no-relabel")
     assert first.exit_code == 0, first.output
-    steps = flags.index("--steps") + 1
-    more = [*flags[:1], off, *flags[2:steps], 4, *flags[steps + 1:], "--resume"]
-    resumed = invoke_craft("pretrain", relabelled, *more)
+    resumed = tiny_pretrain(off, 4, "--resume")
     assert resumed.exit_code == 0, resumed.output
     assert "relabelled views off, goal weight 0" in resumed.stdout
     assert json.loads((off / "config.json").read_text())["relabel"] is False
