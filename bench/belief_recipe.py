@@ -94,6 +94,16 @@ SETTINGS: dict[str, tuple[str, list[str]]] = {
     "recipe-relabel-goal10-joint-lr3e-4": ("craft", ["--relabel", "--goal-weight", "10",
                                                      "--model", "cross_kv=joint", "--lr", "3e-4",
                                                      "--lr-warmup", "100"]),
+    # two blocks per stack: a first cross-attention can mark where rewards rose before a
+    # second reads there; and reward tokens that carry their state, (rho_t, reset_t, s_t)
+    "recipe-relabel-goal10-joint-blocks2": ("craft", ["--relabel", "--goal-weight", "10",
+                                                      "--model", "cross_kv=joint", "--model",
+                                                      "n_blocks=2"]),
+    "recipe-relabel-goal10-rstate": ("craft", ["--relabel", "--goal-weight", "10", "--model",
+                                               "reward_state=true"]),
+    "recipe-relabel-goal10-joint-rstate": ("craft", ["--relabel", "--goal-weight", "10",
+                                                     "--model", "cross_kv=joint", "--model",
+                                                     "reward_state=true"]),
     "varibad": ("varibad", ["--recipe", "paper"]),
     "varibad-recipe": ("varibad", []),
 }

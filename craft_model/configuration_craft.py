@@ -23,7 +23,11 @@ class CraftConfig(BeliefConfig):
     carry the states: a reward-weighted average of where rewards were earned, which is what
     locating a hidden goal takes. `cross_rope` False leaves the cross-attention's queries and
     keys unrotated (the paper rotates them): where it looks is then decided by content alone,
-    not by how far back a slot is.
+    not by how far back a slot is. `reward_state` True makes each reward token (rho_t,
+    reset_t, s_t), the reward earned with the state it was earned at, as a GRU's input is:
+    the reward stream's self-attention then reads transitions, and its values can carry
+    products of rewards and states (how the reward changed with where the arm went), which
+    neither the paper's split streams nor the joint memory can form at one position.
     """
 
     d_model: int = 256
@@ -35,6 +39,7 @@ class CraftConfig(BeliefConfig):
     rope_base: float = 10_000.0
     cross_kv: str = "split"  # "split" (paper: keys u^s, values u^r) or "joint" ([u^s ; u^r])
     cross_rope: bool = True  # RoPE on the cross-attention's queries and keys (the paper's)
+    reward_state: bool = False  # reward tokens (rho_t, reset_t, s_t); the paper's: (rho_t, reset_t)
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -8,7 +8,8 @@ step is one numba call: every linear map reads its (out, in) weights once, four 
 by two of weights at a time (`_affine`), and the attentions over the cache are
 `cached_attention`'s kernel, on the cache in place.
 
-    step = FusedStep(self_kv, cross_kv, heads, eps, joint, cross_rope)  # once per buffer set
+    # once per set of buffers:
+    step = FusedStep(self_kv, cross_kv, heads, eps, joint, cross_rope, reward_state)
     mu, std = step(state, arrival_reward, reset, lengths, weights)
 
 It computes what `BeliefModel.step` and `CraftBelief._forward_step` compute op by op
@@ -279,7 +280,7 @@ def _write(buf, row_index, pos, keys, values):  # pragma: no cover (compiled)
 
 @numba.njit(fastmath=_FAST, nogil=True, cache=True)
 def _craft_step(states, rewards, resets, pos, W, self_kv, cross_kv, lo, hi, heads, eps,
-                joint, cross_rope, mu, std):  # pragma: no cover (compiled)
+                joint, cross_rope, reward_state, mu, std):  # pragma: no cover (compiled)
     # Rows lo..hi-1 of a batch of Bt: states (Bt, S), rewards (Bt,) float32 raw; resets (Bt,)
     # bool; pos (Bt,) int64 each row's position, advanced by one; self_kv, cross_kv: the
     # cache's buffers, (nb, 2Bt, H, 2, C, hd) and (nb, Bt, H, 2, C, hd), float32 or uint16
@@ -306,6 +307,9 @@ def _craft_step(states, rewards, resets, pos, W, self_kv, cross_kv, lo, hi, head
         start = resets[b] or pos[b] == 0
         inputs[1, b, 0] = np.float32(0.0) if start else (rewards[b] - reward_mean) / reward_std
         inputs[1, b, 1] = np.float32(1.0) if start else np.float32(0.0)
+        if reward_state:  # the reward token carries the state it was earned at
+            for j in range(S):
+                inputs[1, b, 2 + j] = inputs[0, b, j]
     nb, _, d3, d = W.qkv_w.shape
     hd = d // heads
     scale = np.float32(hd ** -0.5)
@@ -410,7 +414,7 @@ def _craft_step(states, rewards, resets, pos, W, self_kv, cross_kv, lo, hi, head
 class FusedStep:
     """The CRAFT step over one set of cache buffers, as one compiled kernel (CPU only).
 
-        step = FusedStep(self_kv, cross_kv, heads, eps, joint, cross_rope)
+        step = FusedStep(self_kv, cross_kv, heads, eps, joint, cross_rope, reward_state)
         mu, std = step(state, arrival_reward, reset, lengths, weights, threads=2)
 
     `self_kv`: the self-attention blocks' buffer (nb, 2, B, H, 2, C, hd); `cross_kv`: the
@@ -433,7 +437,7 @@ class FusedStep:
     """
 
     def __init__(self, self_kv: Tensor, cross_kv: Tensor, heads: int, eps: float,
-                 joint: bool, cross_rope: bool):
+                 joint: bool, cross_rope: bool, reward_state: bool):
         for buf in (self_kv, cross_kv):
             if buf.device.type != "cpu" or not buf.is_contiguous() or \
                     buf.dtype not in (torch.float32, torch.bfloat16):
@@ -447,7 +451,7 @@ class FusedStep:
 
         self.batch_size, self.capacity = B, C
         self._self_kv, self._cross_kv = numpy(self_kv, 2 * B), numpy(cross_kv, B)
-        self._config = (heads, np.float32(eps), joint, cross_rope)
+        self._config = (heads, np.float32(eps), joint, cross_rope, reward_state)
         self.needed = 0
 
     def __call__(self, state: Tensor, arrival_reward: Tensor, reset: Tensor, lengths: Tensor,

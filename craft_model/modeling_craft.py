@@ -2,6 +2,7 @@
 
 state tokens  s_0 .. s_T   -> embed -> causal self-attention (RoPE) -> u^s_0 .. u^s_T
 reward tokens (rho_t, reset_t) -> embed -> causal self-attention (RoPE) -> u^r_0 .. u^r_T
+      (`reward_state`: the tokens (rho_t, reset_t, s_t).)
 h_i = cross-attention(query u^s_{i+1}; keys u^s_0..u^s_i; values u^r_0..u^r_i)  (RoPE: query
       position i+1, key positions j), then psi(h_i) -> mu, log-variance.
       (`cross_kv = "joint"`: keys and values both from [u^s_j ; u^r_j].)
@@ -332,9 +333,9 @@ class CraftBelief(BeliefModel):
             nn.Linear(config.state_dim, config.state_embed_dim), nn.ReLU(),
             nn.Linear(config.state_embed_dim, d),
         )
-        # reward token: (normalised arrival reward, reset flag)
+        # reward token: (normalised arrival reward, reset flag[, normalised state])
         self.reward_embed = nn.Sequential(
-            nn.Linear(2, config.reward_embed_dim), nn.ReLU(),
+            nn.Linear(self.reward_width, config.reward_embed_dim), nn.ReLU(),
             nn.Linear(config.reward_embed_dim, d),
         )
         self.drop = nn.Dropout(config.dropout)
@@ -355,12 +356,19 @@ class CraftBelief(BeliefModel):
     def model_type(self) -> str:
         return "craft-sd" if self.config.decode_state else "craft"
 
+    @property
+    def reward_width(self) -> int:
+        """The width of a reward token: 2, or 2 + state_dim with `reward_state`."""
+        return 2 + self.config.state_dim * self.config.reward_state
+
     def _encode(self, states: Tensor, reward_tokens: Tensor,
                 prev_actions: Tensor | None) -> Tensor:
         x = self.drop(self.state_embed(states))  # (B, T, d)
         for block in self.state_blocks:
             x = block(x, self.rope)
         u_s = self.ln_state(x)
+        if self.config.reward_state:
+            reward_tokens = torch.cat([reward_tokens, states], -1)  # (B, T, 2 + S)
         r = self.drop(self.reward_embed(reward_tokens))  # (B, T, d)
         for block in self.reward_blocks:
             r = block(r, self.rope)
@@ -386,8 +394,8 @@ class CraftBelief(BeliefModel):
             cross_kv=weight.new_zeros((cfg.n_blocks, batch_size, H, 2, C, hd),
                                       dtype=kv_dtype),
         )
-        inputs = weight.new_zeros(2, batch_size, max(cfg.state_dim, 2))
-        cache.inputs = (inputs, inputs[0, :, :cfg.state_dim], inputs[1, :, :2])
+        inputs = weight.new_zeros(2, batch_size, max(cfg.state_dim, self.reward_width))
+        cache.inputs = (inputs, inputs[0, :, :cfg.state_dim], inputs[1, :, :self.reward_width])
         self._make_views(cache)
         # a new context is the moment to take up parameters replaced since the last packing
         self.__dict__.pop("_packed", None)
@@ -402,7 +410,8 @@ class CraftBelief(BeliefModel):
         if cache.self_kv.device.type == "cpu" and self.head.weight.dtype == torch.float32:
             cfg = self.config
             cache.fused = FusedStep(cache.self_kv, cache.cross_kv, H, self.ln_state.eps,
-                                    joint=cfg.cross_kv == "joint", cross_rope=cfg.cross_rope)
+                                    joint=cfg.cross_kv == "joint", cross_rope=cfg.cross_rope,
+                                    reward_state=cfg.reward_state)
 
     def reserve(self, cache: CraftCache, tokens: int) -> None:
         """Make room for `tokens` per row at once (at most max_context_len), so that no later
@@ -450,7 +459,8 @@ class CraftBelief(BeliefModel):
             proj.append(_stack([_folded(blk.attn.proj) for blk in blocks]))
             ffn.append(_stack([_folded(blk.ffn.net[0], blk.ln_2) for blk in blocks])
                        + _stack([_folded(blk.ffn.net[2]) for blk in blocks]))
-        width, hidden = max(cfg.state_dim, 2), max(cfg.state_embed_dim, cfg.reward_embed_dim)
+        width = max(cfg.state_dim, self.reward_width)
+        hidden = max(cfg.state_embed_dim, cfg.reward_embed_dim)
         first = [_folded(seq[0]) for seq in (self.state_embed, self.reward_embed)]
         second = [_folded(seq[2]) for seq in (self.state_embed, self.reward_embed)]
         embed = (torch.stack([_padded(w, width, hidden) for w, _ in first]),
@@ -526,7 +536,9 @@ class CraftBelief(BeliefModel):
         P = self._step_weights()
         _, state_in, reward_in = cache.inputs
         state_in.copy_(state)
-        reward_in.copy_(reward_token)
+        reward_in[:, :2].copy_(reward_token)
+        if self.config.reward_state:
+            reward_in[:, 2:].copy_(state)
         if aligned and self.step_graphs != "off" and (state.is_cuda
                                                       or self.step_graphs == "buckets"):
             return self._bucketed_step(cache, P, n_max)

@@ -37,7 +37,7 @@ IGNORED_KEYS = frozenset({"seed", "out", "device", "workers", "env_workers", "re
 # default, the behaviour before it existed): a run recorded before a field was added and one
 # recorded after, with its default, are seeds of one configuration. (The CRAFT fields, filled
 # into other models' configs alike, change no comparison between those.)
-BELIEF_FIELDS_BEFORE = {"cross_kv": "split", "cross_rope": True}
+BELIEF_FIELDS_BEFORE = {"cross_kv": "split", "cross_rope": True, "reward_state": False}
 BELIEF_CONFIG_KEYS = ("belief_config", "model_config")  # finetune's and pretrain's
 
 

@@ -249,6 +249,26 @@ def test_craft_config_rejects_unknown_cross_kv():
         tiny("craft", cross_kv="both")
 
 
+@pytest.mark.parametrize("reward_state", [False, True])
+def test_craft_reward_stream_reads_the_states_only_with_reward_state(reward_state):
+    """The paper's reward stream sees (rho_t, reset_t) alone: other states under the same
+    rewards leave u^r unchanged. With `reward_state` each token carries s_t, so they change
+    it, position by position (causally: a state changed at t changes u^r from t on)."""
+    belief = tiny("craft", reward_state=reward_state).eval()
+    assert belief.reward_embed[0].in_features == 2 + S * reward_state
+    streams = []
+    belief.ln_reward.register_forward_hook(lambda _m, _i, out: streams.append(out))
+    states, next_rewards, resets, actions = context(B=1, T=12)
+    rho = arrival_rewards(next_rewards, resets)
+    moved = states.clone()
+    moved[:, 6] += 1.0
+    belief.infer(states, rho, resets)
+    belief.infer(moved, rho, resets)
+    before, after = streams
+    assert torch.equal(before[:, :6], after[:, :6])
+    assert torch.equal(before, after) != reward_state
+
+
 @pytest.mark.parametrize("name", MODELS)
 def test_context_longer_than_allowed_errors(name):
     belief = tiny(name, max_context_len=8)

@@ -107,17 +107,19 @@ def test_step_rejects_wrong_shapes():
                              torch.zeros(2, dtype=torch.bool))
 
 
-@pytest.mark.parametrize("cross_kv, cross_rope", [("split", True), ("joint", True),
-                                                  ("split", False), ("joint", False)])
-def test_craft_step_equals_infer_with_two_blocks_per_stack(cross_kv, cross_rope):
+@pytest.mark.parametrize("cross_kv, cross_rope, reward_state", [
+    ("split", True, False), ("joint", True, False), ("split", False, False),
+    ("joint", False, False), ("split", True, True), ("joint", False, True)])
+def test_craft_step_equals_infer_with_two_blocks_per_stack(cross_kv, cross_rope, reward_state):
     """Deeper stacks: every self-attention block caches its own keys and values, and cross
     blocks after the first query with their input instead of the state stream; with both
     kinds of cross-attention memory (the paper's split keys and values, or joint), with and
-    without RoPE in the cross-attention."""
+    without RoPE in the cross-attention, with the paper's reward tokens and with tokens that
+    carry their state."""
     torch.manual_seed(0)
     belief = build_belief("craft", state_dim=S, action_dim=A, reward_decoder_layers=(8,),
                           n_blocks=2, cross_kv=cross_kv, cross_rope=cross_rope,
-                          **tiny_sizes("craft")).eval()
+                          reward_state=reward_state, **tiny_sizes("craft")).eval()
     assert belief.cross_blocks[0].attn.key.in_features == (32 if cross_kv == "joint" else 16)
     states, rho, resets, actions = meta_episode(B=2, T=300, seed=3)
     clear_at = [120, 301]  # row 0 starts a second context: the rows' positions differ
@@ -166,14 +168,15 @@ def test_craft_step_writes_its_cache_in_place():
     assert (mu_s - belief.infer(states, rho, resets)[0]).abs().max() < 1e-5
 
 
-@pytest.mark.parametrize("cross_kv, cross_rope", [("split", True), ("joint", False)])
-def test_craft_bucketed_step_equals_infer(monkeypatch, cross_kv, cross_rope):
+@pytest.mark.parametrize("cross_kv, cross_rope, reward_state", [("split", True, False),
+                                                                ("joint", False, True)])
+def test_craft_bucketed_step_equals_infer(monkeypatch, cross_kv, cross_rope, reward_state):
     """The code a GPU captures as CUDA graphs (positions read on the device, writes by index,
     attention over a whole bucket of slots under masks), run uncaptured on the CPU."""
     from craft_model import modeling_craft
 
     monkeypatch.setattr(modeling_craft, "GRAPH_BUCKET", 64)  # 300 steps cross 5 buckets
-    belief = tiny("craft", cross_kv=cross_kv, cross_rope=cross_rope)
+    belief = tiny("craft", cross_kv=cross_kv, cross_rope=cross_rope, reward_state=reward_state)
     belief.step_graphs = "buckets"
     calls = []
     bucketed = belief._bucketed_step

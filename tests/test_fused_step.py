@@ -52,7 +52,8 @@ def stepped(belief, kernel, kv_dtype, states, rho, resets, cache=None, clear_at=
 @pytest.mark.parametrize("kv_dtype", [torch.float32, torch.bfloat16])
 @pytest.mark.parametrize("sizes", [{}, {"cross_kv": "joint"},
                                    {"n_blocks": 2, "cross_rope": False},
-                                   {"n_blocks": 2, "cross_kv": "joint"}])
+                                   {"n_blocks": 2, "cross_kv": "joint"},
+                                   {"reward_state": True}])
 def test_fused_step_runs_on_a_cpu_and_equals_the_step_op_by_op(monkeypatch, kv_dtype, sizes):
     calls = []
     kernel = fused_step._craft_step
