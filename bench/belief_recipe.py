@@ -95,15 +95,16 @@ SETTINGS: dict[str, tuple[str, list[str]]] = {
                                                      "--model", "cross_kv=joint", "--lr", "3e-4",
                                                      "--lr-warmup", "100"]),
     # two blocks per stack: a first cross-attention can mark where rewards rose before a
-    # second reads there; and reward tokens that carry their state, (rho_t, reset_t, s_t)
+    # second reads there; reward tokens that carry their state, (rho_t, reset_t, s_t); and
+    # twice the heads (each of half the size), twice the directions a layer can weigh by
     "recipe-relabel-goal10-joint-blocks2": ("craft", ["--relabel", "--goal-weight", "10",
                                                       "--model", "cross_kv=joint", "--model",
                                                       "n_blocks=2"]),
     "recipe-relabel-goal10-rstate": ("craft", ["--relabel", "--goal-weight", "10", "--model",
                                                "reward_state=true"]),
-    "recipe-relabel-goal10-joint-rstate": ("craft", ["--relabel", "--goal-weight", "10",
+    "recipe-relabel-goal10-joint-heads8": ("craft", ["--relabel", "--goal-weight", "10",
                                                      "--model", "cross_kv=joint", "--model",
-                                                     "reward_state=true"]),
+                                                     "n_heads=8"]),
     "varibad": ("varibad", ["--recipe", "paper"]),
     "varibad-recipe": ("varibad", []),
 }
