@@ -105,6 +105,10 @@ SETTINGS: dict[str, tuple[str, list[str]]] = {
     "recipe-relabel-goal10-joint-heads8": ("craft", ["--relabel", "--goal-weight", "10",
                                                      "--model", "cross_kv=joint", "--model",
                                                      "n_heads=8"]),
+    # dropout 0.2 (on the attention weights too): no head can rest on a single slot
+    "recipe-relabel-goal10-joint-dropout0.2": ("craft", ["--relabel", "--goal-weight", "10",
+                                                         "--model", "cross_kv=joint",
+                                                         "--model", "dropout=0.2"]),
     "varibad": ("varibad", ["--recipe", "paper"]),
     "varibad-recipe": ("varibad", []),
 }
