@@ -38,7 +38,20 @@ contexts longer than p:
   on the pretraining variations, and on held-out ones this is the belief's goal estimate as a
   policy could read it. None for a model without a goal decoder;
 - ``active_dims``: the latent dimensions whose KL(N(mu_p, std_p) || N(0, 1)), averaged over
-  the probed contexts, exceeds 0.05 nats: the dimensions that carry anything.
+  the probed contexts, exceeds 0.05 nats: the dimensions that carry anything;
+- ``goal_r2_ideal`` and ``goal_blind``, on data collected with ``craft collect --relabel K``
+  (which records, at every step, the reward the same states would have earned under K other
+  variations' goals): the ceiling on what the rewards say of the goal. An ideal reader of the
+  rewards, which knows the reward function and the candidate goals (the context's own and its
+  K relabelled ones), keeps the candidates whose rewards r_1..r_p on this context's states
+  (the transitions out of s_0..s_{p-1}, those output p has seen) all agree with the context's
+  own to within ``IDEAL_TOLERANCE``, and guesses their mean. ``goal_r2_ideal`` is that
+  guess's R^2, no fit; ``goal_blind`` the fraction of contexts whose rewards so far rule out
+  no candidate at all: rewards that do not depend on the goal (push-v3's, say, until the
+  object moves). With K + 1 the variations of the probed split, the candidates are its goals,
+  the prior a belief faces; fewer candidates make the ceiling higher (easier to tell apart).
+  The states may say more (a scripted arm heads for its goal): this is the rewards' share.
+  None without relabels.
 
 ``per_task`` repeats every figure but accuracy task by task (task -> figure -> position), each
 probe fitted on that task's contexts only: a task whose goal sits at a fixed offset from its
@@ -67,7 +80,9 @@ import numpy as np
 import torch
 
 from craft_data.contexts import ContextData, load_contexts
-from craft_data.features import OBS_STATE, REWARD
+from craft_data.features import OBS_STATE, RELABEL_COLUMNS, REWARD
+from craft_data.frames import read_info
+from craft_data.hub import resolve_dataset
 from craft_model import BeliefModel, arrival_rewards, load_belief
 from craft_model.modeling_belief import MIN_STD
 from pipelines.probe_fit import cross_val_accuracy, cross_val_r2, grouped_folds, r2_score
@@ -76,12 +91,16 @@ DEFAULT_POSITIONS = (1, 10, 100, 500, 1000)
 DEFAULT_FOLDS = 5
 BATCH_FRAMES = 8_192  # frames per inference batch: bounds memory whatever the context length
 ACTIVE_KL = 0.05  # nats: a latent dimension with less mean KL to N(0, 1) carries nothing
+# reward units: an ideal reader does not tell apart goals whose rewards agree this closely
+# (MetaWorld's rewards are 0..10)
+IDEAL_TOLERANCE = 1e-3
 GOAL_METRICS = ("goal_r2", "goal_r2_state", "goal_r2_joint", "goal_gain",
                 "goal_r2_mean", "goal_r2_state_mean", "goal_r2_joint_mean", "goal_gain_mean")
 DECODED_GOAL_METRICS = ("goal_r2_decoded", "goal_error_decoded")
 REWARD_METRICS = ("reward_r2", "reward_r2_copy")
+IDEAL_METRICS = ("goal_r2_ideal", "goal_blind")
 METRICS = ("accuracy", "accuracy_mean", *GOAL_METRICS, *DECODED_GOAL_METRICS, *REWARD_METRICS,
-           "active_dims")
+           "active_dims", *IDEAL_METRICS)
 TASK_METRICS = tuple(m for m in METRICS if not m.startswith("accuracy"))
 
 
@@ -100,6 +119,8 @@ class Readout:
     reward_target: np.ndarray  # (C, P) r_p, on the same scale
     reward_copy: np.ndarray  # (C, P) the last arrival reward output p has seen, same scale
     goal_pred: np.ndarray | None = None  # (C, P, G) raw goal decoded from mu_p (goal decoder)
+    goal_ideal: np.ndarray | None = None  # (C, P, 3) the ideal reward reader's goal (relabels)
+    goal_blind: np.ndarray | None = None  # (C, P) 1.0 where no candidate is ruled out yet
 
 
 # ------------------------------------------------------------------ reading beliefs
@@ -175,6 +196,36 @@ def _last_seen_reward(data: ContextData, frames: np.ndarray,
     return np.where(before >= 0, arrival[np.maximum(before, 0)], np.nan), before
 
 
+def ideal_reward_reader(data: ContextData, positions: Sequence[int],
+                        tolerance: float = IDEAL_TOLERANCE
+                        ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The ideal reward reader's goal (C, P, 3) and whether it is blind (C, P) at ``positions``
+    (see ``goal_r2_ideal`` in the module docstring); NaN where a context is not longer than
+    the position. None for data without relabels and their goals."""
+    if data.goals is None or data.relabel_rewards is None or data.relabel_goals is None:
+        return None
+    positions = np.asarray(positions, np.int64)
+    C, P = data.num_contexts, len(positions)
+    estimate, blind = np.full((C, P, 3), np.nan), np.full((C, P), np.nan)
+    # NaN (padding views) compares False below, so a padding view is never a candidate
+    disagree = np.abs(data.relabel_rewards.astype(np.float64)
+                      - data.next_rewards.astype(np.float64)[:, None])  # (N, K)
+    for c in range(C):
+        start, length = int(data.context_starts[c]), int(data.context_lengths[c])
+        here = np.flatnonzero(positions < length)
+        if not len(here):
+            continue
+        views = np.flatnonzero(data.relabel_groups[c] != -1)  # (K',) real relabelled views
+        # worst disagreement over r_1..r_{t+1}, the rewards of frames start..start + t
+        worst = np.maximum.accumulate(disagree[start:start + length, views], axis=0)  # (T, K')
+        goals = np.concatenate([data.goals[start][None], data.relabel_goals[start, views]])
+        agree = np.concatenate([np.ones((len(here), 1), bool),
+                                worst[positions[here] - 1] <= tolerance], axis=1)  # (P', 1+K')
+        estimate[c, here] = agree @ goals.astype(np.float64) / agree.sum(1, keepdims=True)
+        blind[c, here] = agree.all(1)
+    return estimate, blind
+
+
 def read_beliefs(belief: BeliefModel, data: ContextData, positions: Sequence[int],
                  batch_frames: int = BATCH_FRAMES) -> Readout:
     """Latent means, running means and decoded rewards at ``positions`` of every context.
@@ -224,6 +275,9 @@ def read_beliefs(belief: BeliefModel, data: ContextData, positions: Sequence[int
             out[key][~present] = np.nan
     for key in ("reward_pred", "reward_target", "reward_copy"):
         out[key][~transition] = np.nan
+    ideal = ideal_reward_reader(data, positions)
+    if ideal is not None:
+        out["goal_ideal"], out["goal_blind"] = ideal
     return Readout(**out)
 
 
@@ -291,7 +345,50 @@ def _figures(readout: Readout, i: int, here: np.ndarray, labels: np.ndarray, fol
     figures["reward_r2_copy"] = r2_score(target[both], copy[both])
     kl = readout.kl[here, i]
     figures["active_dims"] = int((kl.mean(0) > ACTIVE_KL).sum()) if len(kl) else None
+    figures.update(dict.fromkeys(IDEAL_METRICS))
+    if goals is not None and readout.goal_ideal is not None:
+        figures.update(_ideal_figures(goals[here, i], readout.goal_ideal[here, i],
+                                      readout.goal_blind[here, i]))
     return figures
+
+
+def _ideal_figures(goal: np.ndarray, ideal: np.ndarray, blind: np.ndarray) -> dict:
+    """``goal_r2_ideal`` and ``goal_blind`` over contexts with a goal and a guess: (M, 3),
+    (M, 3), (M,); empty if there are none."""
+    ok = np.isfinite(goal).all(1) & np.isfinite(ideal).all(1)
+    if not ok.any():
+        return {}
+    return {"goal_r2_ideal": r2_score(goal[ok], ideal[ok]),
+            "goal_blind": float(blind[ok].mean())}
+
+
+def ideal_reward_figures(data: ContextData, positions: Sequence[int],
+                         tolerance: float = IDEAL_TOLERANCE) -> dict:
+    """The ideal reward reader's figures alone, no belief needed (``bench/goal_ceiling.py``):
+    metric -> position -> value over every context, and ``per_task`` (task -> metric ->
+    position -> value), as :func:`probe_beliefs` gives them. ``data`` must be loaded with
+    relabels and goals."""
+    ideal = ideal_reward_reader(data, positions, tolerance)
+    if ideal is None:
+        raise ValueError("the ideal reward reader needs relabelled rewards and their goals: "
+                         "collect with craft collect --relabel K, load with_relabels=True "
+                         "and with_goals=True")
+    estimate, blind = ideal
+    positions = [int(p) for p in positions]
+    frames = np.minimum(data.context_starts[:, None] + np.asarray(positions)[None, :],
+                        len(data.goals) - 1)
+    goals = data.goals[frames].astype(np.float64)  # (C, P, 3)
+    tasks = np.asarray(data.context_tasks)
+    result: dict = {m: {} for m in IDEAL_METRICS}
+    result["per_task"] = {str(t): {m: {} for m in IDEAL_METRICS} for t in np.unique(tasks)}
+    for i, p in enumerate(positions):
+        reaches = data.context_lengths > p
+        for where, figures in ((reaches, result), *(
+                (reaches & (tasks == t), result["per_task"][t]) for t in result["per_task"])):
+            values = _ideal_figures(goals[where, i], estimate[where, i], blind[where, i])
+            for m in IDEAL_METRICS:
+                figures[m][p] = values.get(m)
+    return result
 
 
 def probe_beliefs(belief: BeliefModel, data: ContextData,
@@ -339,7 +436,8 @@ def probe_beliefs(belief: BeliefModel, data: ContextData,
                 per_task[task][metric][p] = value
     if goals is None:
         for metrics in (result, *per_task.values()):
-            metrics.update(dict.fromkeys((*GOAL_METRICS, *DECODED_GOAL_METRICS)))
+            metrics.update(dict.fromkeys((*GOAL_METRICS, *DECODED_GOAL_METRICS,
+                                          *IDEAL_METRICS)))
     majority = np.bincount(labels).max() / len(labels)
     result.update(chance=float(majority), tasks=tasks, positions=kept,
                   folds=int(fold.max()) + 1, model_type=belief.model_type, per_task=per_task)
@@ -351,13 +449,18 @@ def probe_run(run: str | Path, dataset: str | Path, state_key: str = OBS_STATE,
               folds: int = DEFAULT_FOLDS, seed: int = 0, device: str = "cpu") -> dict:
     """``craft probe RUN DATASET``: load the run's belief and the dataset, then probe."""
     belief = load_belief(run, device=device)
+    features = read_info(resolve_dataset(dataset))["features"]
+    # the ideal reward reader's figures need every relabel column
+    relabelled = reward_key == REWARD and all(k in features for k in RELABEL_COLUMNS)
     data = load_contexts([dataset], state_key=state_key, reward_key=reward_key,
-                         with_actions=belief.uses_actions, with_goals=True)
+                         with_actions=belief.uses_actions, with_goals=True,
+                         with_relabels=relabelled)
     return {"run": str(run), "dataset": str(dataset),
             **probe_beliefs(belief, data, positions, folds, seed)}
 
 
-PER_TASK_ROWS = ("goal_r2_state", "goal_r2_joint", "goal_gain", "reward_r2", "reward_r2_copy")
+PER_TASK_ROWS = ("goal_r2_state", "goal_r2_joint", "goal_gain", "reward_r2", "reward_r2_copy",
+                 *IDEAL_METRICS)
 
 
 def format_probe(result: dict) -> str:
@@ -374,15 +477,19 @@ def format_probe(result: dict) -> str:
         fmt = "{:d}" if metric == "active_dims" else "{:.3f}"
         return [name, *(cell(values, p, fmt) for p in positions)]
 
-    shown = [m for m in METRICS if m not in DECODED_GOAL_METRICS
-             or any(v is not None for v in (result[m] or {}).values())]
+    def computed(metric: str) -> bool:
+        return any(v is not None for v in (result[metric] or {}).values())
+
+    optional = (*DECODED_GOAL_METRICS, *IDEAL_METRICS)  # shown only where the model/data have them
+    shown = [m for m in METRICS if m not in optional or computed(m)]
     rows = [header] + [metric_row(m, result[m], m) for m in shown]
     rows.append(["contexts", *(cell(result["contexts"], p, "{:d}") for p in positions)])
     rows.append(["variations", *(cell(result["variations"], p, "{:d}") for p in positions)])
     per_task = result.get("per_task") or {}
     if len(per_task) > 1:
         for task, figures in per_task.items():
-            rows += [metric_row(f"{task}: {m}", figures[m], m) for m in PER_TASK_ROWS]
+            rows += [metric_row(f"{task}: {m}", figures[m], m) for m in PER_TASK_ROWS
+                     if m not in optional or computed(m)]
     widths = [max(len(row[j]) for row in rows) for j in range(len(header))]
     lines = ["  ".join(c.ljust(w) if j == 0 else c.rjust(w)
                        for j, (c, w) in enumerate(zip(row, widths, strict=True))).rstrip()
@@ -395,5 +502,9 @@ def format_probe(result: dict) -> str:
               "goal_gain = goal_r2_joint ([s_p, mu_p]) - goal_r2_state (s_p): what the belief "
               "adds to the state; reward_r2 is evidence only above reward_r2_copy (the last "
               "reward seen)"]
+    if computed("goal_r2_ideal"):
+        footer.append("goal_r2_ideal: the goal an ideal reader of the rewards seen would "
+                      "give, among the context's own and relabelled goals (the rewards' "
+                      "ceiling); goal_blind: the share of contexts whose rewards rule out none")
     head = [f"probe of {result['model_type']} belief" + (f": {title}" if title else "")]
     return "\n".join(head + lines + footer)

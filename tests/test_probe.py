@@ -11,7 +11,13 @@ import torch
 from craft_data.contexts import ContextData
 from craft_model import BeliefModel, arrival_rewards, build_belief, save_belief
 from craft_model.configuration_belief import BeliefConfig
-from pipelines.probe import format_probe, probe_beliefs, probe_run, read_beliefs
+from pipelines.probe import (
+    format_probe,
+    ideal_reward_figures,
+    probe_beliefs,
+    probe_run,
+    read_beliefs,
+)
 from pipelines.probe_fit import cross_val_accuracy, cross_val_r2, grouped_folds, r2_score
 
 S, A = 6, 2
@@ -331,3 +337,74 @@ def test_a_goal_decoders_own_goal_is_scored_without_a_fit():
                           positions=(5,))
     assert plain["goal_r2_decoded"][5] is None and plain["goal_error_decoded"][5] is None
     assert "goal_r2_decoded" not in format_probe(plain)
+
+
+# ------------------------------------------------------------------ the ideal reward reader
+
+
+def with_relabels(data: ContextData, reward_of) -> ContextData:
+    """Every context's relabelled views: the goals of every other variation of its task, each
+    with the rewards ``reward_of(goal, t)`` would give at step t (as ``craft collect --relabel``
+    records them); the context's own rewards are made the same function of its own goal."""
+    starts, lengths = data.context_starts, data.context_lengths
+    own_goals = data.goals[starts]  # (C, 3)
+    groups = data.context_groups
+    variations = np.unique(groups)
+    goal_of = {int(g): own_goals[np.flatnonzero(groups == g)[0]] for g in variations}
+    k = len(variations) // len(set(data.context_tasks)) - 1
+    n = len(data.states)
+    data.relabel_rewards = np.full((n, k), np.nan, np.float32)
+    data.relabel_goals = np.full((n, k, 3), np.nan, np.float32)
+    data.relabel_groups = np.full((data.num_contexts, k), -1, np.int64)
+    for c, (start, length) in enumerate(zip(starts, lengths, strict=True)):
+        t = np.arange(length)
+        frames = slice(start, start + length)
+        data.next_rewards[frames] = reward_of(own_goals[c], t)
+        others = [int(g) for g in variations if g != groups[c]
+                  and data.context_tasks[np.flatnonzero(groups == g)[0]] == data.context_tasks[c]]
+        for j, g in enumerate(others):
+            data.relabel_rewards[frames, j] = reward_of(goal_of[g], t)
+            data.relabel_goals[frames, j] = goal_of[g]
+            data.relabel_groups[c, j] = g
+    return data
+
+
+def test_the_ideal_reward_reader_is_blind_until_the_rewards_depend_on_the_goal():
+    """Rewards are 0 for the first 5 steps, then the sign of the goal's x: an ideal reader sees
+    nothing at p <= 5 (every candidate agrees: its guess is the mean goal, R^2 0) and from
+    p = 6 on keeps exactly the candidates whose x has the same sign; the goal's y, which no
+    reward shows, stays at its mean among them."""
+    H = 15
+    data = synthetic(tasks=1, variations=12, lengths=(2 * H,), episode_len=H, seed=3)
+    with_relabels(data, lambda goal, t: np.where(t < 5, 0.0, np.sign(goal[0])))
+    data.relabel_groups[0, -1] = -1  # a padded view (fewer relabels) is never a candidate
+    data.relabel_rewards[data.context_starts[0]:data.context_starts[0] + 2 * H, -1] = np.nan
+    result = probe_beliefs(RewardMeanBelief(BeliefConfig(state_dim=S, latent_dim=3)), data,
+                           positions=(1, 5, 6, H, H + 1))
+    goals = data.goals[data.context_starts].astype(np.float64)  # (C, 3)
+    for p in (1, 5):
+        assert result["goal_blind"][p] == 1.0
+        assert result["goal_r2_ideal"][p] == pytest.approx(0.0, abs=0.05)  # context 0: 1 fewer
+    same_sign = np.sign(goals[:, 0])[:, None] == np.sign(goals[:, 0])[None, :]  # (C, C)
+    expected = same_sign @ goals / same_sign.sum(1, keepdims=True)
+    # context 0 lacks the candidate of its padded view; context 1 shares its variation
+    lost = data.relabel_goals[data.context_starts[0], -1]
+    keep = same_sign[0] & ~np.all(goals == lost, axis=1)
+    expected[0] = goals[keep].mean(0)
+    for p in (6, H, H + 1):
+        assert result["goal_blind"][p] == 0.0
+        assert result["goal_r2_ideal"][p] == pytest.approx(r2_score(goals, expected), abs=1e-9)
+    assert 0.3 < result["goal_r2_ideal"][H] < 0.9  # x half known, y not at all
+    assert result["per_task"]["task-0"]["goal_r2_ideal"][H] == result["goal_r2_ideal"][H]
+    assert "goal_r2_ideal" in format_probe(result)
+    alone = ideal_reward_figures(data, (5, H))  # the same figures without a belief
+    for metric in ("goal_r2_ideal", "goal_blind"):
+        assert alone[metric] == {p: result[metric][p] for p in (5, H)}
+        assert alone["per_task"]["task-0"][metric][H] == result[metric][H]
+    loose = ideal_reward_figures(data, (H,), tolerance=2.5)  # sign(x) differs by 2: blind
+    assert loose["goal_blind"][H] == 1.0
+    plain = synthetic(tasks=1, variations=12, lengths=(2 * H,), episode_len=H, seed=3)
+    without = probe_beliefs(RewardMeanBelief(BeliefConfig(state_dim=S, latent_dim=3)), plain,
+                            positions=(5, H))
+    assert without["goal_r2_ideal"] == {5: None, H: None}
+    assert "goal_r2_ideal" not in format_probe(without)

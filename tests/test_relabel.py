@@ -13,7 +13,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from conftest import craft_killed_when, invoke_craft
+import torch
+from conftest import craft_killed_when, invoke_craft, tiny_sizes
 from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 from test_resume import dataset_contents
 
@@ -21,6 +22,7 @@ from craft_data.benchmarks import load_benchmark
 from craft_data.contexts import load_contexts, sample_windows
 from craft_data.frames import data_files, read_columns, read_info
 from craft_data.lerobot_io import RELABEL_COLUMNS
+from craft_model import build_belief, save_belief
 from pipelines.collect import CollectConfig, collect
 from pipelines.pretrain import (
     RECIPE_GOAL_WEIGHT,
@@ -293,3 +295,34 @@ def test_datasets_with_other_relabel_counts_mix(relabelled, tmp_path):
     assert list(data.relabel_groups[3:, 0]) == list(data.context_groups[[4, 3]])
     contexts, views = data.views(np.arange(5))
     assert len(views) == 3 * 3 + 2 * 2
+
+
+def test_push_rewards_say_nothing_of_the_goal_until_the_hand_is_at_the_puck(tmp_path):
+    """push-v3's reward reads the goal only through in_place, which it adds once the open
+    gripper is within 2 cm of the puck: before that every relabelled reward equals the real
+    one, and craft probe's ideal reward reader is blind (its guess the mean goal, R^2 0);
+    after it, the rewards tell the 3 candidate goals apart, across the reset too."""
+    out = tmp_path / "push"
+    collect(CollectConfig(out=out, workers=1, relabel=2, benchmark="push-v3", split="train",
+                          variations=3, meta_episodes=1, episodes_per_meta=2, max_steps=40,
+                          noise=(0.0,), seed=0), show_progress=False)
+    cols = read_columns(out, ["observation.state", "next.reward", "next.reward_relabel"])
+    obs = cols["observation.state"]
+    hand, puck = obs[:, :3], obs[:, 4:7]
+    # the tcp sits between the pads, a little below the hand: 2 cm of tcp is > 2 cm of hand
+    far = np.linalg.norm(hand - puck, axis=1) > 0.1
+    assert far.sum() > 40
+    equal = np.abs(cols["next.reward_relabel"] - cols["next.reward"][:, None]).max(1) < 1e-6
+    assert equal[far].all()
+    run = tmp_path / "run"
+    torch.manual_seed(0)
+    save_belief(build_belief("gru", state_dim=39, action_dim=4, **tiny_sizes("gru")),
+                run / "checkpoints" / "last")
+    result = invoke_craft("probe", run, out, "--positions", "5,39,40,41", "--json")
+    assert result.exit_code == 0, result.output
+    figures = json.loads(result.stdout)
+    assert figures["goal_blind"]["5"] == 1.0
+    assert figures["goal_r2_ideal"]["5"] == pytest.approx(0.0, abs=1e-9)
+    for p in ("39", "40", "41"):  # p = 40 is episode 2's first frame: episode 1's rewards
+        assert figures["goal_blind"][p] == 0.0
+        assert figures["goal_r2_ideal"][p] == pytest.approx(1.0)
