@@ -242,7 +242,10 @@ def test_gelu_equals_torchs_exact_gelu():
     x = torch.linspace(-12, 12, 20_001)[None]
     ours = x.numpy().copy()
     fused_step._gelu_(ours)
-    np.testing.assert_allclose(ours, F.gelu(x).numpy(), rtol=0, atol=1e-6)
+    # erf within 4e-7 puts GELU = x (1 + erf(x / sqrt 2)) / 2 within |x| 2e-7 plus float32
+    # rounding: about 1.2e-6 at |x| = 3-6 (the clamp is at 4 sqrt 2), a few ulps of the result;
+    # how many depends on torch's own erf, which changes between versions
+    np.testing.assert_allclose(ours, F.gelu(x).numpy(), rtol=0, atol=2e-6)
 
 
 def test_a_bfloat16_cache_stores_what_torch_rounds_to():
