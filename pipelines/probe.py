@@ -48,10 +48,12 @@ contexts longer than p:
   own to within ``IDEAL_TOLERANCE``, and guesses their mean. ``goal_r2_ideal`` is that
   guess's R^2, no fit; ``goal_blind`` the fraction of contexts whose rewards so far rule out
   no candidate at all: rewards that do not depend on the goal (push-v3's, say, until the
-  object moves). With K + 1 the variations of the probed split, the candidates are its goals,
-  the prior a belief faces; fewer candidates make the ceiling higher (easier to tell apart).
-  The states may say more (a scripted arm heads for its goal): this is the rewards' share.
-  None without relabels.
+  open gripper reaches the puck). With K + 1 the variations of the probed split, the
+  candidates are its goals, the prior a belief faces; fewer candidates make the ceiling
+  higher (easier to tell apart), and so does a finite set where the rewards tell one number
+  of the goal (a distance), which then still singles a candidate out. The states may say
+  more (a scripted arm heads for its goal): this is the rewards' share. None without
+  relabels.
 
 ``per_task`` repeats every figure but accuracy task by task (task -> figure -> position), each
 probe fitted on that task's contexts only: a task whose goal sits at a fixed offset from its
