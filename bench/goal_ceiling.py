@@ -19,31 +19,26 @@ import time
 from pathlib import Path
 
 import numpy as np
+from belief_recipe import probe_positions  # the same positions as the recipe sweep's
 
-from craft_data.contexts import ContextData, load_contexts
+from craft_data.contexts import load_contexts
 from pipelines.probe import IDEAL_METRICS, IDEAL_TOLERANCE, ideal_reward_figures
 
 
-def probe_positions(horizon: int) -> list[int]:
-    """The positions bench/belief_recipe.py probes: inside episode 1, p = H, H + 1, episode 2."""
-    H = horizon
-    return sorted({2, 10, H // 3, 2 * H // 3, H - 1, H, H + 1, H + H // 2, 2 * H - 1})
-
-
-def keep_candidates(data: ContextData, count: int, seed: int = 0) -> ContextData:
-    """``data`` with each context's relabelled views cut to ``count - 1`` drawn at random (the
-    rest marked padding, which the reader ignores): the ceiling with fewer candidate goals.
-    A finite set of candidates flatters the reader where the rewards tell only one number of
-    the goal (its distance from the object, say): that number still singles one out. How the
-    ceiling falls as candidates are added shows how much of it is that."""
+def fewer_candidates(groups: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
+    """A copy of ``relabel_groups`` (C, K) with each context's relabelled views cut to
+    ``count - 1`` drawn at random (the rest marked padding, which the reader ignores): the
+    ceiling with fewer candidate goals. A finite set of candidates flatters the reader where
+    the rewards tell only one number of the goal (its distance from the object, say): that
+    number still singles one out. How the ceiling falls as candidates are added shows how
+    much of it is that."""
     rng = np.random.default_rng(seed)
-    groups = data.relabel_groups.copy()
+    groups = groups.copy()
     for c in range(len(groups)):
         views = np.flatnonzero(groups[c] != -1)
         if len(views) >= count:
             groups[c, rng.choice(views, len(views) - (count - 1), replace=False)] = -1
-    data.relabel_groups = groups
-    return data
+    return groups
 
 
 def fmt(value: float | None) -> str:
@@ -64,27 +59,34 @@ def main() -> None:
     positions = probe_positions(args.horizon)
     tolerances = [float(t) for t in args.tolerance.split(",")]
     counts = [int(c) for c in args.candidates.split(",") if c] or [None]
-    for dataset, tolerance, count in ((d, t, c) for d in args.datasets for t in tolerances
-                                      for c in counts):
-        tick = time.perf_counter()
+    for dataset in args.datasets:
         data = load_contexts([dataset], with_goals=True, with_relabels=True)
-        if count is not None:
-            keep_candidates(data, count)
-        result = ideal_reward_figures(data, positions, tolerance)
-        candidates = 1 + int((data.relabel_groups != -1).sum(1).min())
-        print(f"\n{dataset}: {data.num_contexts} contexts, at least {candidates} candidate "
-              f"goals each, tolerance {tolerance:g} ({time.perf_counter() - tick:.1f} s)")
-        print("task".ljust(24) + "metric".ljust(15) + "".join(f"p={p}".rjust(8)
-                                                            for p in positions))
-        for task, figures in result["per_task"].items():
-            for metric in IDEAL_METRICS:
-                print(task.ljust(24) + metric.ljust(15)
-                      + "".join(fmt(figures[metric][p]).rjust(8) for p in positions))
-        at_h = [f["goal_r2_ideal"][args.horizon] for f in result["per_task"].values()]
-        at_h = [v for v in at_h if v is not None]
-        if at_h:
-            print(f"mean over the {len(at_h)} task(s) of goal_r2_ideal at p = H = "
-                  f"{args.horizon}: {sum(at_h) / len(at_h):.3f}")
+        all_groups = data.relabel_groups
+        for tolerance, count in ((t, c) for t in tolerances for c in counts):
+            tick = time.perf_counter()
+            data.relabel_groups = (all_groups if count is None
+                                   else fewer_candidates(all_groups, count))
+            result = ideal_reward_figures(data, positions, tolerance)
+            candidates = 1 + int((data.relabel_groups != -1).sum(1).min())
+            print_ceiling(dataset, data.num_contexts, candidates, tolerance, result, positions,
+                          args.horizon, time.perf_counter() - tick)
+
+
+def print_ceiling(dataset: Path, contexts: int, candidates: int, tolerance: float,
+                  result: dict, positions: list[int], horizon: int, seconds: float) -> None:
+    print(f"\n{dataset}: {contexts} contexts, at least {candidates} candidate goals each, "
+          f"tolerance {tolerance:g} ({seconds:.1f} s)")
+    print("task".ljust(24) + "metric".ljust(15) + "".join(f"p={p}".rjust(8)
+                                                        for p in positions))
+    for task, figures in result["per_task"].items():
+        for metric in IDEAL_METRICS:
+            print(task.ljust(24) + metric.ljust(15)
+                  + "".join(fmt(figures[metric][p]).rjust(8) for p in positions))
+    at_h = [f["goal_r2_ideal"][horizon] for f in result["per_task"].values()]
+    at_h = [v for v in at_h if v is not None]
+    if at_h:
+        print(f"mean over the {len(at_h)} task(s) of goal_r2_ideal at p = H = {horizon}: "
+              f"{sum(at_h) / len(at_h):.3f}")
 
 
 if __name__ == "__main__":

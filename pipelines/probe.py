@@ -354,6 +354,14 @@ def _figures(readout: Readout, i: int, here: np.ndarray, labels: np.ndarray, fol
     return figures
 
 
+def _goals_at(data: ContextData, positions: Sequence[int]) -> np.ndarray:
+    """(C, P, 3) every context's goal at ``positions`` (clipped to the last frame where a
+    context is shorter: the figures leave those contexts out)."""
+    frames = np.minimum(data.context_starts[:, None] + np.asarray(positions)[None, :],
+                        len(data.goals) - 1)
+    return data.goals[frames].astype(np.float64)
+
+
 def _ideal_figures(goal: np.ndarray, ideal: np.ndarray, blind: np.ndarray) -> dict:
     """``goal_r2_ideal`` and ``goal_blind`` over contexts with a goal and a guess: (M, 3),
     (M, 3), (M,); empty if there are none."""
@@ -377,9 +385,7 @@ def ideal_reward_figures(data: ContextData, positions: Sequence[int],
                          "and with_goals=True")
     estimate, blind = ideal
     positions = [int(p) for p in positions]
-    frames = np.minimum(data.context_starts[:, None] + np.asarray(positions)[None, :],
-                        len(data.goals) - 1)
-    goals = data.goals[frames].astype(np.float64)  # (C, P, 3)
+    goals = _goals_at(data, positions)
     tasks = np.asarray(data.context_tasks)
     result: dict = {m: {} for m in IDEAL_METRICS}
     result["per_task"] = {str(t): {m: {} for m in IDEAL_METRICS} for t in np.unique(tasks)}
@@ -416,9 +422,7 @@ def probe_beliefs(belief: BeliefModel, data: ContextData,
     readout = read_beliefs(belief, data, kept, batch_frames)
     goals = None
     if data.goals is not None and np.isfinite(data.goals).all(1).any():
-        frames = np.minimum(data.context_starts[:, None] + np.asarray(kept)[None, :],
-                            len(data.goals) - 1)
-        goals = data.goals[frames].astype(np.float64)  # (C, P, 3)
+        goals = _goals_at(data, kept)
 
     result: dict = {metric: {} for metric in METRICS}
     result["contexts"], result["variations"] = {}, {}
