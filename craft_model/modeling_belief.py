@@ -231,6 +231,12 @@ class BeliefModel(nn.Module):
             return rewards
         return self._norm_rewards(rewards)
 
+    def reward_from_target(self, targets: Tensor) -> Tensor:
+        """Raw rewards from the reward decoder's scale: the inverse of ``reward_target``."""
+        if self.config.reward_targets == "raw":
+            return targets
+        return targets * self.reward_std + self.reward_mean
+
     # ---------------------------------------------------------------- subclass interface
 
     def _encode(self, states: Tensor, reward_tokens: Tensor,

@@ -31,6 +31,11 @@ contexts longer than p:
   output p has seen r_p), no fit, over the contexts that have both. Rewards are smooth, so
   this copy is a strong predictor: ``reward_r2`` is evidence of task inference only where it
   beats it;
+- ``reward_rmse`` and ``reward_rmse_copy``: the root-mean-square errors of the same two
+  predictions, in the reward's own units. An R^2 divides by how much r_p varies across the
+  contexts, and where it barely varies (a scripted arm resting at its goal, every context
+  earning the same reward) a small error is a large negative R^2: the errors show whether
+  the decoder is far off or the target nearly constant;
 - ``goal_r2_decoded`` and ``goal_error_decoded``, for a belief pretrained with goal supervision
   (``craft pretrain --goal-weight``, a goal decoder): R^2 of the goal its own decoder reads
   from mu_p, and that goal's root-mean-square error per coordinate in the goal's units
@@ -99,7 +104,7 @@ IDEAL_TOLERANCE = 1e-3
 GOAL_METRICS = ("goal_r2", "goal_r2_state", "goal_r2_joint", "goal_gain",
                 "goal_r2_mean", "goal_r2_state_mean", "goal_r2_joint_mean", "goal_gain_mean")
 DECODED_GOAL_METRICS = ("goal_r2_decoded", "goal_error_decoded")
-REWARD_METRICS = ("reward_r2", "reward_r2_copy")
+REWARD_METRICS = ("reward_r2", "reward_r2_copy", "reward_rmse", "reward_rmse_copy")
 IDEAL_METRICS = ("goal_r2_ideal", "goal_blind")
 METRICS = ("accuracy", "accuracy_mean", *GOAL_METRICS, *DECODED_GOAL_METRICS, *REWARD_METRICS,
            "active_dims", *IDEAL_METRICS)
@@ -117,9 +122,9 @@ class Readout:
     kl: np.ndarray  # (C, P, L) KL(N(mu_p, std_p) || N(0, 1)) per latent dimension
     state: np.ndarray  # (C, P, S) s_p, raw
     state_running: np.ndarray  # (C, P, S) mean of s_0..s_p, raw
-    reward_pred: np.ndarray  # (C, P) decoded r_p, as the decoder is trained (normalised or raw)
-    reward_target: np.ndarray  # (C, P) r_p, on the same scale
-    reward_copy: np.ndarray  # (C, P) the last arrival reward output p has seen, same scale
+    reward_pred: np.ndarray  # (C, P) decoded r_p, in the reward's units
+    reward_target: np.ndarray  # (C, P) r_p
+    reward_copy: np.ndarray  # (C, P) the last arrival reward output p has seen
     goal_pred: np.ndarray | None = None  # (C, P, G) raw goal decoded from mu_p (goal decoder)
     goal_ideal: np.ndarray | None = None  # (C, P, 3) the ideal reward reader's goal (relabels)
     goal_blind: np.ndarray | None = None  # (C, P) 1.0 where no candidate is ruled out yet
@@ -172,9 +177,8 @@ def _read_batch(belief: BeliefModel, data: ContextData, contexts: np.ndarray,
     s = belief._norm_states(states)  # the decoders read normalised states, as in the ELBO
     action_prev = None if actions is None else actions[:, p - 1]
     pred = belief.reward_decoder(mu_p, s[:, p - 1], s[:, p], action_prev)  # (B, P)
-    target = belief.reward_target(next_rewards[:, p - 1])
-    out = {"mu": mu_p, "running": running, "kl": kl, "reward_pred": pred,
-           "reward_target": target}
+    out = {"mu": mu_p, "running": running, "kl": kl,
+           "reward_pred": belief.reward_from_target(pred), "reward_target": next_rewards[:, p - 1]}
     if belief.goal_decoder is not None:  # the decoder's normalised goal, back to raw units
         out["goal_pred"] = belief.goal_decoder(mu_p) * belief.goal_std + belief.goal_mean
     return out
@@ -270,8 +274,7 @@ def read_beliefs(belief: BeliefModel, data: ContextData, positions: Sequence[int
                             / (positions[None, :, None] + 1.0))
     copy, source = _last_seen_reward(data, frame, belief.reward_lag)
     copy = np.where(source >= starts, copy, np.nan)  # never a reward of another context
-    copy = torch.as_tensor(copy, device=belief.reward_mean.device)
-    out["reward_copy"] = belief.reward_target(copy).double().cpu().numpy()
+    out["reward_copy"] = copy
     for key in ("mu", "running", "kl", "state", "state_running", "goal_pred"):
         if key in out:
             out[key][~present] = np.nan
@@ -304,6 +307,10 @@ def _check_positions(positions: Sequence[int], data: ContextData,
 
 def _gain(joint: float | None, alone: float | None) -> float | None:
     return None if joint is None or alone is None else joint - alone
+
+
+def _rmse(target: np.ndarray, pred: np.ndarray) -> float | None:
+    return float(np.sqrt(np.mean((target - pred) ** 2))) if len(target) else None
 
 
 def _figures(readout: Readout, i: int, here: np.ndarray, labels: np.ndarray, fold: np.ndarray,
@@ -345,6 +352,8 @@ def _figures(readout: Readout, i: int, here: np.ndarray, labels: np.ndarray, fol
     both = has_target & np.isfinite(copy)
     figures["reward_r2"] = r2_score(target[has_target], pred[has_target])
     figures["reward_r2_copy"] = r2_score(target[both], copy[both])
+    figures["reward_rmse"] = _rmse(target[has_target], pred[has_target])
+    figures["reward_rmse_copy"] = _rmse(target[both], copy[both])
     kl = readout.kl[here, i]
     figures["active_dims"] = int((kl.mean(0) > ACTIVE_KL).sum()) if len(kl) else None
     figures.update(dict.fromkeys(IDEAL_METRICS))
@@ -465,8 +474,7 @@ def probe_run(run: str | Path, dataset: str | Path, state_key: str = OBS_STATE,
             **probe_beliefs(belief, data, positions, folds, seed)}
 
 
-PER_TASK_ROWS = ("goal_r2_state", "goal_r2_joint", "goal_gain", "reward_r2", "reward_r2_copy",
-                 *IDEAL_METRICS)
+PER_TASK_ROWS = ("goal_r2_state", "goal_r2_joint", "goal_gain", *REWARD_METRICS, *IDEAL_METRICS)
 
 
 def format_probe(result: dict) -> str:

@@ -174,6 +174,37 @@ def test_reward_r2_decodes_transition_into_position():
     assert result["reward_r2"][29] == pytest.approx(1.0)
 
 
+class NearlyConstantDecoder(torch.nn.Module):
+    """Decodes r_p = 5 + 1e-3 s_p[0] on a normalised scale (mean 2, std 4), 0.01 too high."""
+
+    def forward(self, belief, state, next_state, action):
+        return (5.0 + 1e-3 * next_state[..., 0] + 0.01 - 2.0) / 4.0
+
+
+def test_reward_errors_are_in_reward_units_and_tell_a_nearly_constant_target():
+    """Every context earns about 5, varying by 1e-4: the decoder, off by 0.01 everywhere, has
+    an R^2 in the thousands below 0 and an error of exactly 0.01 in reward units; the copy's
+    error is the one-step change of the reward."""
+    data = synthetic(lengths=(30,), episode_len=30)
+    data.next_rewards[:-1] = 5.0 + 1e-3 * data.states[1:, 0]  # r_p = 5 + 1e-3 s_p[0]
+    belief = tiny_belief("gru")  # identity state normalisation: the decoder sees raw states
+    belief.reward_mean.fill_(2.0)
+    belief.reward_std.fill_(4.0)
+    belief.reward_decoder = NearlyConstantDecoder()
+    p = 5
+    result = probe_beliefs(belief, data, positions=(p,))
+    starts = data.context_starts
+    target, copy = data.next_rewards[starts + p - 1], data.next_rewards[starts + p - 2]
+    assert result["reward_rmse"][p] == pytest.approx(0.01, rel=1e-4)
+    assert result["reward_r2"][p] < -1000
+    assert result["reward_rmse_copy"][p] == pytest.approx(np.sqrt(np.mean((target - copy) ** 2)),
+                                                          rel=1e-4)
+    assert result["reward_rmse_copy"][p] < 1e-3
+    assert result["per_task"]["task-0"]["reward_rmse"][p] == pytest.approx(0.01, rel=1e-4)
+    table = format_probe(result)
+    assert "reward_rmse_copy" in table and "task-1: reward_rmse" in table
+
+
 def test_probe_beliefs_keys_positions_and_determinism():
     data = synthetic(variations=10, lengths=(30, 12))  # alternate contexts are short
     belief = tiny_belief("gru")
