@@ -109,6 +109,24 @@ SETTINGS: dict[str, tuple[str, list[str]]] = {
     "recipe-relabel-goal10-joint-dropout0.2": ("craft", ["--relabel", "--goal-weight", "10",
                                                          "--model", "cross_kv=joint",
                                                          "--model", "dropout=0.2"]),
+    # reward tokens that carry their state through a reward embedding as wide as the model
+    # (its default 16 hidden units are the paper's for a 2-number token): products of a
+    # reward and where it was earned, at every position, for the attention to average
+    "recipe-relabel-goal10-rstate-wide": ("craft", ["--relabel", "--goal-weight", "10",
+                                                    "--model", "reward_state=true",
+                                                    "--model", "reward_embed_dim=256"]),
+    "recipe-relabel-goal10-joint-rstate-wide": ("craft", ["--relabel", "--goal-weight", "10",
+                                                          "--model", "cross_kv=joint",
+                                                          "--model", "reward_state=true",
+                                                          "--model", "reward_embed_dim=256"]),
+    # the two halves of the last setting apart: the state in the paper's narrow embedding,
+    # and the wide embedding of the paper's (rho_t, reset_t)
+    "recipe-relabel-goal10-joint-rstate": ("craft", ["--relabel", "--goal-weight", "10",
+                                                     "--model", "cross_kv=joint",
+                                                     "--model", "reward_state=true"]),
+    "recipe-relabel-goal10-joint-wide": ("craft", ["--relabel", "--goal-weight", "10",
+                                                   "--model", "cross_kv=joint",
+                                                   "--model", "reward_embed_dim=256"]),
     "varibad": ("varibad", ["--recipe", "paper"]),
     "varibad-recipe": ("varibad", []),
 }

@@ -391,6 +391,7 @@ def test_reward_targets_raw_or_normalised(targets):
     assert (losses["reward_mse"].item() < 1e-10) == (targets == "raw")
     r = torch.tensor([6.0])
     assert belief.reward_target(r).item() == (6.0 if targets == "raw" else 1.0)
+    assert belief.reward_from_target(belief.reward_target(r)).item() == 6.0
 
 
 def test_reward_decoder_reads_the_next_state_only_when_asked():
