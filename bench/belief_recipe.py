@@ -25,6 +25,7 @@ setting whose probes exist is read back, not rerun, so the sweep resumes.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import subprocess
@@ -32,10 +33,14 @@ import sys
 import time
 from pathlib import Path
 
+from craft_model.configuration_craft import CraftConfig
+from pipelines.pretrain import RECIPE_MODEL
+
 # name -> (belief, pretrain flags). "paper" is the paper's ELBO as `craft pretrain --recipe
 # paper` trains it; the others change one lever at a time or combine the ones that helped.
 # CRAFT's "recipe*" rows ran at the paper's step size, CRAFT's default before the sweep moved
-# it to 1e-4 ("recipe-lr1e-4" is today's default): they keep it, so each row reruns as it ran.
+# it to 1e-4 ("recipe-lr1e-4"): they keep it, so each row reruns as it ran. Today's default on a
+# relabelled collection is "recipe-relabel-goal10-joint-rstate-wide" (`paper_architecture`).
 AT_PAPER_LR = ["--lr", "1e-3"]
 SETTINGS: dict[str, tuple[str, list[str]]] = {
     "paper": ("craft", ["--recipe", "paper"]),
@@ -138,15 +143,30 @@ def probe_positions(horizon: int) -> list[int]:
     return sorted({2, 10, H // 3, 2 * H // 3, H - 1, H, H + 1, H + H // 2, 2 * H - 1})
 
 
+def paper_architecture(flags: list[str]) -> list[str]:
+    """``--model`` flags that give the fields of the goal recipe's CRAFT architecture
+    (``RECIPE_MODEL``) which ``flags`` do not name their paper values (``CraftConfig``'s)."""
+    named = {flags[i + 1].partition("=")[0] for i, f in enumerate(flags[:-1]) if f == "--model"}
+    paper = {f.name: f.default for f in dataclasses.fields(CraftConfig)}
+    out = []
+    for key in RECIPE_MODEL["goal"]["craft"]:
+        if key not in named:
+            value = paper[key]
+            out += ["--model", f"{key}={value if isinstance(value, str) else json.dumps(value)}"]
+    return out
+
+
 def run_setting(name: str, args: argparse.Namespace) -> dict:
     run = args.out / name
     belief, flags = SETTINGS[name]
     craft = [sys.executable, "-m", "cli.main"]
     env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
     # each row as it ran: no relabels and no goal supervision unless its flags name them (craft
-    # pretrain's defaults turn both on where the collections carry relabels)
+    # pretrain's defaults turn both on where the collections carry relabels), and CRAFT with
+    # the paper's reward tokens and memory unless they do (the goal recipe's since this sweep)
     flags = [*flags, *([] if "--relabel" in flags else ["--no-relabel"]),
-             *([] if "--goal-weight" in flags else ["--goal-weight", "0"])]
+             *([] if "--goal-weight" in flags else ["--goal-weight", "0"]),
+             *(paper_architecture(flags) if belief == "craft" else [])]
     tick = time.perf_counter()
     if not (run / "eval.json").exists():
         subprocess.run([*craft, "pretrain", *map(str, args.train), "--out", str(run),

@@ -74,6 +74,14 @@ RECIPES: dict[str, dict] = {
     "paper": {},
     "goal": {"decode": "all", "reward_decoder_next_state": True, "beta_kl": 0.01},
 }
+# A recipe's architecture per model type, config overrides applied after RECIPES' (and before
+# --decode and --model). Under "goal", CRAFT's reward tokens carry the state each reward was
+# earned at, through an embedding as wide as the model, and its cross-attention reads keys and
+# values from both streams: a belief that reads a wandering arm's rewards, where the paper's
+# tokens (rho_t, reset_t) read almost nothing of them (docs/belief_recipe.md).
+RECIPE_MODEL: dict[str, dict[str, dict]] = {
+    "goal": {"craft": {"reward_state": True, "reward_embed_dim": 256, "cross_kv": "joint"}},
+}
 PAPER_LR = 1e-3  # the belief's Adam step size in the paper's table
 # A recipe's step size per model type, where it is not the paper's. Under "goal", CRAFT at 1e-4
 # and 3e-4 carried more of a held-out goal across the episode reset than at 1e-3 on each of 3
@@ -242,10 +250,11 @@ def training_record(datasets: list[str]) -> dict:
 # -- model ---------------------------------------------------------------------------------------
 
 def model_overrides(config: PretrainConfig) -> dict:
-    """The belief config fields this run sets: its recipe's, then ``--decode``, then
-    ``--goal-weight``'s ``beta_goal``, then ``--model``."""
+    """The belief config fields this run sets: its recipe's (``RECIPES``, then
+    ``RECIPE_MODEL`` for the model type), then ``--decode``, then ``--goal-weight``'s
+    ``beta_goal``, then ``--model``."""
     goal = {"beta_goal": config.goal_weight} if config.goal_weight else {}
-    return {**RECIPES[config.recipe],
+    return {**RECIPES[config.recipe], **RECIPE_MODEL.get(config.recipe, {}).get(config.belief, {}),
             **({} if config.decode is None else {"decode": config.decode}), **goal,
             **config.model}
 

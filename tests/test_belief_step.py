@@ -107,19 +107,22 @@ def test_step_rejects_wrong_shapes():
                              torch.zeros(2, dtype=torch.bool))
 
 
-@pytest.mark.parametrize("cross_kv, cross_rope, reward_state", [
-    ("split", True, False), ("joint", True, False), ("split", False, False),
-    ("joint", False, False), ("split", True, True), ("joint", False, True)])
-def test_craft_step_equals_infer_with_two_blocks_per_stack(cross_kv, cross_rope, reward_state):
+@pytest.mark.parametrize("cross_kv, cross_rope, reward_state, reward_embed_dim", [
+    ("split", True, False, 4), ("joint", True, False, 4), ("split", False, False, 4),
+    ("joint", False, False, 4), ("split", True, True, 4), ("joint", False, True, 4),
+    ("joint", True, True, 12)])
+def test_craft_step_equals_infer_with_two_blocks_per_stack(cross_kv, cross_rope, reward_state,
+                                                           reward_embed_dim):
     """Deeper stacks: every self-attention block caches its own keys and values, and cross
     blocks after the first query with their input instead of the state stream; with both
     kinds of cross-attention memory (the paper's split keys and values, or joint), with and
     without RoPE in the cross-attention, with the paper's reward tokens and with tokens that
-    carry their state."""
+    carry their state, also embedded wider than the states (the goal recipe's)."""
     torch.manual_seed(0)
+    sizes = {**tiny_sizes("craft"), "reward_embed_dim": reward_embed_dim}
     belief = build_belief("craft", state_dim=S, action_dim=A, reward_decoder_layers=(8,),
                           n_blocks=2, cross_kv=cross_kv, cross_rope=cross_rope,
-                          reward_state=reward_state, **tiny_sizes("craft")).eval()
+                          reward_state=reward_state, **sizes).eval()
     assert belief.cross_blocks[0].attn.key.in_features == (32 if cross_kv == "joint" else 16)
     states, rho, resets, actions = meta_episode(B=2, T=300, seed=3)
     clear_at = [120, 301]  # row 0 starts a second context: the rows' positions differ

@@ -53,7 +53,11 @@ def stepped(belief, kernel, kv_dtype, states, rho, resets, cache=None, clear_at=
 @pytest.mark.parametrize("sizes", [{}, {"cross_kv": "joint"},
                                    {"n_blocks": 2, "cross_rope": False},
                                    {"n_blocks": 2, "cross_kv": "joint"},
-                                   {"reward_state": True}])
+                                   {"reward_state": True},
+                                   # the goal recipe's: reward tokens with their state, embedded
+                                   # wider than the states (their side of the step is padded)
+                                   {"reward_state": True, "reward_embed_dim": 12,
+                                    "cross_kv": "joint"}])
 def test_fused_step_runs_on_a_cpu_and_equals_the_step_op_by_op(monkeypatch, kv_dtype, sizes):
     calls = []
     kernel = fused_step._craft_step

@@ -21,6 +21,7 @@ from pipelines.pretrain import (
     RESUME_BEFORE,
     RESUME_IDENTITY,
     PretrainConfig,
+    model_overrides,
     pretrain,
     warmed_lr,
 )
@@ -44,6 +45,10 @@ def test_run_writes_what_it_promises(small_collection, tmp_path):
     run = pretrain(tiny([small_collection], tmp_path / "run"))
     config = json.loads((run / "config.json").read_text())
     assert config["belief"] == "craft" and config["model_config"]["d_model"] == 32
+    # the goal recipe's CRAFT: reward tokens with their state, embedded wide; the joint memory
+    assert {k: config["model_config"][k] for k in ("reward_state", "reward_embed_dim",
+                                                   "cross_kv")} == {
+        "reward_state": True, "reward_embed_dim": 256, "cross_kv": "joint"}
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     train = [x for x in lines if "loss" in x]
     assert [x["step"] for x in train] == [2, 4, 6]
@@ -202,6 +207,22 @@ def test_the_step_size_defaults_to_the_recipes_for_the_model_type(tmp_path):
     with pytest.raises(ValueError, match="lr 0.001 \\(asked 0.0001\\)"):
         check_same_settings(tmp_path, PretrainConfig(datasets=["d"], out=tmp_path).to_json(),
                             RESUME_IDENTITY, RESUME_BEFORE)
+
+
+def test_the_goal_recipe_builds_its_craft_architecture_and_only_for_craft(tmp_path):
+    def overrides(**kw):
+        return model_overrides(PretrainConfig(datasets=["d"], out=tmp_path, **kw))
+
+    recipe = {"reward_state": True, "reward_embed_dim": 256, "cross_kv": "joint"}
+    assert recipe.items() <= overrides().items()
+    # the paper's ELBO keeps the paper's CRAFT; the GRU (which has a reward_embed_dim too),
+    # VariBAD and craft-sd, whose architectures were not measured, keep their own
+    for kw in ({"recipe": "paper"}, {"belief": "gru"}, {"belief": "varibad"},
+               {"belief": "craft-sd"}):
+        assert not set(recipe) & set(overrides(**kw)), kw
+    # --model wins over the recipe, field by field
+    mine = overrides(model={"reward_state": False})
+    assert mine["reward_state"] is False and mine["cross_kv"] == "joint"
 
 
 def test_a_run_from_before_the_recipe_resumes_as_the_paper_elbo_it_was(tmp_path):
