@@ -144,8 +144,9 @@ def probe_positions(horizon: int) -> list[int]:
 
 
 def paper_architecture(flags: list[str]) -> list[str]:
-    """``--model`` flags that give the fields of the goal recipe's CRAFT architecture
-    (``RECIPE_MODEL``) which ``flags`` do not name their paper values (``CraftConfig``'s)."""
+    """``--model`` flags that set each field of the goal recipe's CRAFT architecture
+    (``RECIPE_MODEL``) that ``flags`` leave unnamed to the paper's value (``CraftConfig``'s
+    default)."""
     named = {flags[i + 1].partition("=")[0] for i, f in enumerate(flags[:-1]) if f == "--model"}
     paper = {f.name: f.default for f in dataclasses.fields(CraftConfig)}
     out = []
