@@ -5,7 +5,8 @@ s_0..s_p and the arrival rewards of s_0..s_{p-1}, see ``docs/alignment.md``) and
 contexts longer than p:
 
 - ``accuracy``: a multinomial logistic regression (small L2) from the latent mean mu_p to the
-  task name;
+  task name; ``accuracy_state``: the same probe from the state s_p alone, the trivial answer
+  beside it (a door's or a drawer's state shows the task);
 - ``goal_r2``: a ridge regression from mu_p to the hidden goal ``observation.goal`` (its
   penalty chosen by cross-validation inside each fit side, see
   ``pipelines.probe_fit.RIDGE_L2``); R^2 = 1 - SSE / SST per goal coordinate, averaged over
@@ -18,8 +19,9 @@ contexts longer than p:
   again) it shows nothing, and whatever the joint probe finds came through the belief;
 - ``accuracy_mean``, ``goal_r2_mean``: the same probes on the running mean of mu_1..mu_p (output
   0 is the prior N(0, I), the same for every context, so it is left out of the mean), and
-  ``goal_r2_state_mean``, ``goal_r2_joint_mean``, ``goal_gain_mean``: the state side of those
-  is [s_p, mean of s_0..s_p], the states' history as the running latent sees it;
+  ``accuracy_state_mean``, ``goal_r2_state_mean``, ``goal_r2_joint_mean``, ``goal_gain_mean``:
+  the state side of those is [s_p, mean of s_0..s_p], the states' history as the running
+  latent sees it;
 - ``reward_r2``: R^2 of the model's own reward decoder at output p, fed the latent mean (not a
   sample, so the score is deterministic) and decoding transition p-1 -> p, i.e. r_p =
   ``next_rewards[p-1]``, as the ELBO does. R^2 is invariant to the affine reward normalisation,
@@ -106,9 +108,10 @@ GOAL_METRICS = ("goal_r2", "goal_r2_state", "goal_r2_joint", "goal_gain",
 DECODED_GOAL_METRICS = ("goal_r2_decoded", "goal_error_decoded")
 REWARD_METRICS = ("reward_r2", "reward_r2_copy", "reward_rmse", "reward_rmse_copy")
 IDEAL_METRICS = ("goal_r2_ideal", "goal_blind")
-METRICS = ("accuracy", "accuracy_mean", *GOAL_METRICS, *DECODED_GOAL_METRICS, *REWARD_METRICS,
+ACCURACY_METRICS = ("accuracy", "accuracy_state", "accuracy_mean", "accuracy_state_mean")
+METRICS = (*ACCURACY_METRICS, *GOAL_METRICS, *DECODED_GOAL_METRICS, *REWARD_METRICS,
            "active_dims", *IDEAL_METRICS)
-TASK_METRICS = tuple(m for m in METRICS if not m.startswith("accuracy"))
+TASK_METRICS = tuple(m for m in METRICS if m not in ACCURACY_METRICS)
 
 
 @dataclass
@@ -319,10 +322,12 @@ def _figures(readout: Readout, i: int, here: np.ndarray, labels: np.ndarray, fol
     ``n_classes``; goal figures None without ``goals``, (C, P, 3) at the positions)."""
     figures: dict[str, float | int | None] = {}
     mu, running = readout.mu[here, i], readout.running[here, i]
+    state, history = readout.state[here, i], readout.state_running[here, i]
     if n_classes is not None:
-        figures["accuracy"] = cross_val_accuracy(mu, labels[here], fold[here], n_classes)
-        figures["accuracy_mean"] = cross_val_accuracy(running, labels[here], fold[here],
-                                                      n_classes)
+        for name, x in (("accuracy", mu), ("accuracy_state", state),
+                        ("accuracy_mean", running),
+                        ("accuracy_state_mean", np.concatenate([state, history], axis=1))):
+            figures[name] = cross_val_accuracy(x, labels[here], fold[here], n_classes)
     if goals is None:
         figures.update(dict.fromkeys(GOAL_METRICS))
     else:
@@ -332,7 +337,6 @@ def _figures(readout: Readout, i: int, here: np.ndarray, labels: np.ndarray, fol
         def r2(*features: np.ndarray) -> float | None:
             return cross_val_r2(np.concatenate(features, axis=1)[ok], goal[ok], fold[here][ok])
 
-        state, history = readout.state[here, i], readout.state_running[here, i]
         for suffix, latent, states in (("", mu, (state,)), ("_mean", running, (state, history))):
             alone, joint = r2(*states), r2(*states, latent)
             figures.update({f"goal_r2{suffix}": r2(latent), f"goal_r2_state{suffix}": alone,

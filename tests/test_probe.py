@@ -338,6 +338,25 @@ def test_goal_gain_is_zero_where_the_state_shows_the_goal():
         assert abs(result["goal_gain"][p]) < 0.05
 
 
+def test_task_accuracy_stands_beside_the_states_own():
+    """Rewards tell the task (reward level = task index), states are noise: the reward-mean
+    belief reads the task and the state alone is near chance. With the task index written
+    into the states, the state alone reads it too (a door's state shows the door)."""
+    data = synthetic(tasks=3, variations=6, lengths=(30,))
+    belief = RewardMeanBelief(BeliefConfig(state_dim=S, latent_dim=3))
+    result = probe_beliefs(belief, data, positions=(5, 20))
+    for p in (5, 20):
+        assert result["accuracy"][p] >= 0.95 and result["accuracy_mean"][p] >= 0.95
+        assert result["accuracy_state"][p] < 0.6 and result["accuracy_state_mean"][p] < 0.6
+    assert "accuracy_state_mean" in format_probe(result)
+    assert "accuracy_state" not in result["per_task"]["task-0"]
+    task = np.repeat([int(t[-1]) for t in data.context_tasks], data.context_lengths)
+    data.states[np.arange(len(task)), task] += 1.0  # state dimension k marks task k
+    shown = probe_beliefs(belief, data, positions=(5, 20))
+    for p in (5, 20):
+        assert shown["accuracy_state"][p] == 1.0 and shown["accuracy_state_mean"][p] == 1.0
+
+
 def test_a_goal_decoders_own_goal_is_scored_without_a_fit():
     """A belief whose goal decoder reads the goal's x off latent 0 (the reward mean, which is
     the goal's x here) and a fixed y and z: its decoded goal is exact once a reward is seen,
