@@ -124,6 +124,18 @@ SETTINGS: dict[str, tuple[str, list[str]]] = {
                                                           "--model", "cross_kv=joint",
                                                           "--model", "reward_state=true",
                                                           "--model", "reward_embed_dim=256"]),
+    # the same at larger step sizes: CRAFT's default of 1e-4 was measured with the paper's tokens
+    "recipe-relabel-goal10-joint-rstate-wide-lr3e-4": ("craft", [
+        "--relabel", "--goal-weight", "10", "--model", "cross_kv=joint", "--model",
+        "reward_state=true", "--model", "reward_embed_dim=256", "--lr", "3e-4"]),
+    "recipe-relabel-goal10-joint-rstate-wide-lr1e-3": ("craft", [
+        "--relabel", "--goal-weight", "10", "--model", "cross_kv=joint", "--model",
+        "reward_state=true", "--model", "reward_embed_dim=256", *AT_PAPER_LR]),
+    # ... at 3e-4 with a 16-dimensional latent (what ML-10's task identity needed)
+    "recipe-relabel-goal10-joint-rstate-wide-lr3e-4-latent16": ("craft", [
+        "--relabel", "--goal-weight", "10", "--model", "cross_kv=joint", "--model",
+        "reward_state=true", "--model", "reward_embed_dim=256", "--lr", "3e-4", "--model",
+        "latent_dim=16"]),
     # the two halves of the last setting apart: the state in the paper's narrow embedding,
     # and the wide embedding of the paper's (rho_t, reset_t)
     "recipe-relabel-goal10-joint-rstate": ("craft", ["--relabel", "--goal-weight", "10",
