@@ -42,6 +42,10 @@ from pipelines.pretrain import RECIPE_MODEL
 # it to 1e-4 ("recipe-lr1e-4"): they keep it, so each row reruns as it ran. Today's default on a
 # relabelled collection is "recipe-relabel-goal10-joint-rstate-wide" (`paper_architecture`).
 AT_PAPER_LR = ["--lr", "1e-3"]
+# the goal recipe's flags and CRAFT architecture, named in full (today's default on a
+# relabelled collection)
+JOINT_RSTATE_WIDE = ["--relabel", "--goal-weight", "10", "--model", "cross_kv=joint", "--model",
+                     "reward_state=true", "--model", "reward_embed_dim=256"]
 SETTINGS: dict[str, tuple[str, list[str]]] = {
     "paper": ("craft", ["--recipe", "paper"]),
     "decode-all": ("craft", ["--recipe", "paper", "--decode", "all"]),
@@ -120,22 +124,15 @@ SETTINGS: dict[str, tuple[str, list[str]]] = {
     "recipe-relabel-goal10-rstate-wide": ("craft", ["--relabel", "--goal-weight", "10",
                                                     "--model", "reward_state=true",
                                                     "--model", "reward_embed_dim=256"]),
-    "recipe-relabel-goal10-joint-rstate-wide": ("craft", ["--relabel", "--goal-weight", "10",
-                                                          "--model", "cross_kv=joint",
-                                                          "--model", "reward_state=true",
-                                                          "--model", "reward_embed_dim=256"]),
+    "recipe-relabel-goal10-joint-rstate-wide": ("craft", JOINT_RSTATE_WIDE),
     # the same at larger step sizes: CRAFT's default of 1e-4 was measured with the paper's tokens
-    "recipe-relabel-goal10-joint-rstate-wide-lr3e-4": ("craft", [
-        "--relabel", "--goal-weight", "10", "--model", "cross_kv=joint", "--model",
-        "reward_state=true", "--model", "reward_embed_dim=256", "--lr", "3e-4"]),
-    "recipe-relabel-goal10-joint-rstate-wide-lr1e-3": ("craft", [
-        "--relabel", "--goal-weight", "10", "--model", "cross_kv=joint", "--model",
-        "reward_state=true", "--model", "reward_embed_dim=256", *AT_PAPER_LR]),
+    "recipe-relabel-goal10-joint-rstate-wide-lr3e-4": ("craft", [*JOINT_RSTATE_WIDE, "--lr",
+                                                                 "3e-4"]),
+    "recipe-relabel-goal10-joint-rstate-wide-lr1e-3": ("craft", [*JOINT_RSTATE_WIDE,
+                                                                 *AT_PAPER_LR]),
     # ... at 3e-4 with a 16-dimensional latent (what ML-10's task identity needed)
     "recipe-relabel-goal10-joint-rstate-wide-lr3e-4-latent16": ("craft", [
-        "--relabel", "--goal-weight", "10", "--model", "cross_kv=joint", "--model",
-        "reward_state=true", "--model", "reward_embed_dim=256", "--lr", "3e-4", "--model",
-        "latent_dim=16"]),
+        *JOINT_RSTATE_WIDE, "--lr", "3e-4", "--model", "latent_dim=16"]),
     # the two halves of the last setting apart: the state in the paper's narrow embedding,
     # and the wide embedding of the paper's (rho_t, reset_t)
     "recipe-relabel-goal10-joint-rstate": ("craft", ["--relabel", "--goal-weight", "10",
