@@ -217,6 +217,10 @@ def pretrain(
              "dataset) from the belief, with this weight (0: unsupervised, the paper). Only "
              "pretraining reads goals. Default: 10 where the relabels are on and every "
              "dataset has the goal, else 0.")] = None,
+    dataset_weights: Annotated[str | None, typer.Option(
+        help="Share of training windows each DATASET gives, relative, comma-separated in "
+             "order (e.g. 1,3: a quarter from the first). Default: every training "
+             "meta-episode equally likely.")] = None,
     lr: Annotated[float | None, typer.Option(
         help="Adam learning rate (default: 1e-4 for craft under --recipe goal, else 1e-3, the "
              "paper's).")] = None,
@@ -260,6 +264,8 @@ def pretrain(
         model=parse_overrides(model or []))
     values["relabel"] = relabel
     values["goal_weight"] = goal_weight
+    values["dataset_weights"] = (None if dataset_weights is None else
+                                 list(parse_floats(dataset_weights, "--dataset-weights")))
     values["wandb"] = wandb
     given = given_options(ctx, config, values)
     file_config = config

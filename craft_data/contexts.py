@@ -59,6 +59,7 @@ class ContextData:
     # NaN in frames of a dataset without the column
     goals: np.ndarray | None = None
     sources: list[str] = field(default_factory=list)
+    context_sources: np.ndarray | None = None  # (C,) int64: each context's index in sources
     # with_relabels: K relabelled views of every context (see the module docstring)
     relabel_rewards: np.ndarray | None = None  # (N, K) float32, r_{t+1} under view k+1's goal
     relabel_goals: np.ndarray | None = None  # (N, K, 3) (with goals): privileged, as goals
@@ -121,6 +122,8 @@ class ContextData:
             context_groups=self.context_groups[contexts],
             actions=None if self.actions is None else self.actions[frames],
             goals=None if self.goals is None else self.goals[frames], sources=self.sources,
+            context_sources=None if self.context_sources is None
+            else self.context_sources[contexts],
             relabel_rewards=None if self.relabel_rewards is None
             else self.relabel_rewards[frames],
             relabel_goals=None if self.relabel_goals is None else self.relabel_goals[frames],
@@ -296,9 +299,9 @@ def _relabel_groups(cols: dict, starts: np.ndarray, context_groups: np.ndarray) 
 
 def _assemble(parts, state_key, reward_key, with_actions, with_goals) -> ContextData:
     states, rewards, resets, lasts, actions, goals = [], [], [], [], [], []
-    starts, lengths, ctx_tasks, ctx_groups = [], [], [], []
+    starts, lengths, ctx_tasks, ctx_groups, ctx_sources = [], [], [], [], []
     offset = 0
-    for _source, cols, episode, tasks, group_offset in parts:
+    for source, (_name, cols, episode, tasks, group_offset) in enumerate(parts):
         n = len(episode)
         reset = np.ones(n, bool)
         reset[1:] = episode[1:] != episode[:-1]
@@ -331,6 +334,7 @@ def _assemble(parts, state_key, reward_key, with_actions, with_goals) -> Context
         lengths.append(context_len)
         ctx_tasks += [tasks.get(int(t), str(t)) for t in task_index[context_start]]
         ctx_groups.append(group + group_offset)
+        ctx_sources.append(np.full(len(context_start), source, np.int64))
         offset += n
     return ContextData(
         states=np.concatenate(states), next_rewards=np.concatenate(rewards),
@@ -341,19 +345,23 @@ def _assemble(parts, state_key, reward_key, with_actions, with_goals) -> Context
         actions=np.concatenate(actions) if with_actions else None,
         goals=np.concatenate(goals) if with_goals else None,
         sources=[p[0] for p in parts],
+        context_sources=np.concatenate(ctx_sources),
     )
 
 
 def sample_windows(data: ContextData, contexts: np.ndarray, batch_size: int, context_len: int,
-                   rng: np.random.Generator, views: np.ndarray | None = None) -> Batch:
+                   rng: np.random.Generator, views: np.ndarray | None = None,
+                   weights: np.ndarray | None = None) -> Batch:
     """``batch_size`` random windows of at most ``context_len`` frames from ``contexts``.
 
     A window of a longer context starts at a random frame; a shorter context is taken whole and
     padded at the end (``valid`` False). ``views`` (one per entry of ``contexts``, as
     :meth:`ContextData.views` gives them): the rewards of that view, 0 the context's own; the
-    same random draws either way.
+    same random draws either way. ``weights`` (one per entry, summing to 1): how likely each
+    entry is to give a window; None: equally likely.
     """
-    pick = rng.integers(0, len(contexts), batch_size)
+    pick = (rng.integers(0, len(contexts), batch_size) if weights is None
+            else rng.choice(len(contexts), batch_size, p=weights))
     chosen = contexts[pick]
     lengths = data.context_lengths[chosen]
     take = np.minimum(lengths, context_len)

@@ -63,10 +63,11 @@ from pipelines.training import TRAINER_STATE, elbo_step, resolve_device, to_tens
 # Settings a resumed run must share with the run it continues (steps may grow).
 RESUME_IDENTITY = ("datasets", "belief", "batch_size", "context_len", "lr", "val_fraction",
                    "seed", "state_key", "reward_key", "decode", "model", "recipe", "relabel",
-                   "lr_warmup", "goal_weight")
+                   "lr_warmup", "goal_weight", "dataset_weights")
 # what runs from before a setting existed trained with: the paper's ELBO, no relabels, a
 # constant step size, no goal supervision
-RESUME_BEFORE = {"recipe": "paper", "relabel": False, "lr_warmup": 0, "goal_weight": 0.0}
+RESUME_BEFORE = {"recipe": "paper", "relabel": False, "lr_warmup": 0, "goal_weight": 0.0,
+                 "dataset_weights": None}
 # Named objectives, as belief config overrides applied before --decode and --model. "paper" is
 # the paper's ELBO (each model's own defaults); "goal" is the measured recipe whose latent holds
 # the hidden goal on held-out variations (docs/belief_recipe.md has the sweep behind it).
@@ -135,6 +136,10 @@ class PretrainConfig:
     # belief's beta_goal); nothing at finetune or evaluate time reads a goal. 0: unsupervised;
     # None: RECIPE_GOAL_WEIGHT where the relabels are on and every dataset has the goal, else 0
     goal_weight: float | None = None
+    # the share of training windows each dataset gives, relative, one per dataset in order
+    # (e.g. [1, 3]: a quarter from the first); None: every training meta-episode (and
+    # relabelled view) equally likely, so each dataset gives its size's share
+    dataset_weights: list[float] | None = None
     show_progress: bool = True
 
     def __post_init__(self) -> None:
@@ -157,6 +162,15 @@ class PretrainConfig:
             raise ValueError(f"--goal-weight must be >= 0, got {self.goal_weight}")
         if self.goal_weight and "beta_goal" in self.model:
             raise ValueError("give the goal's weight once: --goal-weight or --model beta_goal=")
+        if self.dataset_weights is not None:
+            self.dataset_weights = [float(w) for w in self.dataset_weights]
+            if len(self.dataset_weights) != len(self.datasets):
+                raise ValueError(f"--dataset-weights gives {len(self.dataset_weights)} weights "
+                                 f"for {len(self.datasets)} datasets: give one per DATASET, "
+                                 "in order")
+            if not all(w > 0 for w in self.dataset_weights):
+                raise ValueError("--dataset-weights must all be positive (leave a dataset out "
+                                 f"to give it none), got {self.dataset_weights}")
         if self.lr_warmup < 0:
             raise ValueError(f"--lr-warmup must be >= 0 updates, got {self.lr_warmup}")
         if not 0 <= self.val_fraction < 1:
@@ -213,15 +227,30 @@ class PretrainData:
     # --relabel: the (context, view) pairs training windows come from (ContextData.views);
     # None: the training contexts with their own rewards
     train_views: tuple[np.ndarray, np.ndarray] | None = None
+    # --dataset-weights: the probability of each training entry (context, or (context, view)
+    # pair) giving a window; None: equally likely
+    train_weights: np.ndarray | None = None
+
+    def train_entries(self) -> np.ndarray:
+        """The context of each training entry windows are drawn from."""
+        return self.train if self.train_views is None else self.train_views[0]
 
     def train_windows(self, batch_size: int, rng: np.random.Generator) -> Batch:
         """A batch of training windows; with relabels each (context, view) pair is equally
-        likely, so a context's own rewards are 1 in 1 + K of its windows."""
+        likely within its dataset, so a context's own rewards are 1 in 1 + K of its windows."""
         if self.train_views is None:
-            return sample_windows(self.data, self.train, batch_size, self.context_len, rng)
+            return sample_windows(self.data, self.train, batch_size, self.context_len, rng,
+                                  weights=self.train_weights)
         contexts, views = self.train_views
         return sample_windows(self.data, contexts, batch_size, self.context_len, rng,
-                              views=views)
+                              views=views, weights=self.train_weights)
+
+    def window_shares(self) -> list[float]:
+        """The share of training windows each dataset gives, in the datasets' order."""
+        sources = self.data.context_sources[self.train_entries()]
+        p = (np.full(len(sources), 1 / len(sources)) if self.train_weights is None
+             else self.train_weights)
+        return np.bincount(sources, weights=p, minlength=len(self.data.sources)).tolist()
 
 
 def prepare_data(config: PretrainConfig) -> PretrainData:
@@ -238,7 +267,24 @@ def prepare_data(config: PretrainConfig) -> PretrainData:
     # and the statistics are those of the training contexts' own rewards: relabels of the same
     # task have the same reward function, and so about the same scale.
     views = data.views(train, np.unique(data.context_groups[val])) if config.relabel else None
-    return PretrainData(data, train, val, Normalization.of(data, train), context_len, views)
+    prepared = PretrainData(data, train, val, Normalization.of(data, train), context_len, views)
+    if config.dataset_weights is not None:
+        prepared.train_weights = entry_weights(data.context_sources[prepared.train_entries()],
+                                               config.dataset_weights, config.datasets)
+    return prepared
+
+
+def entry_weights(sources: np.ndarray, dataset_weights: list[float], datasets: list[str]
+                  ) -> np.ndarray:
+    """Each training entry's probability, from its dataset's index (``sources``): dataset d's
+    entries share ``dataset_weights[d]`` of the total equally."""
+    counts = np.bincount(sources, minlength=len(dataset_weights))
+    empty = [datasets[d] for d in np.flatnonzero(counts == 0)]
+    if empty:
+        raise ValueError(f"--dataset-weights: {', '.join(empty)} has no training meta-episode "
+                         "left after holding out validation variations")
+    p = np.asarray(dataset_weights)[sources] / counts[sources]
+    return p / p.sum()
 
 
 def training_record(datasets: list[str]) -> dict:
@@ -428,6 +474,7 @@ def _pretrain(config: PretrainConfig, ranks: Ranks, device: torch.device) -> Pat
                      "train_views": len(prepared.train) if prepared.train_views is None
                      else len(prepared.train_views[1]),
                      "context_len": prepared.context_len,
+                     "window_shares": prepared.window_shares(),  # in the datasets' order
                      "tasks": sorted(set(prepared.data.context_tasks))},
             "trained_on": belief.trained_on,
             "device": str(device), "world_size": ranks.world_size,

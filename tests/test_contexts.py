@@ -125,6 +125,23 @@ def test_windows_and_masks(small_collection):
     assert np.all(long.next_rewards[~long.valid] == 0)
 
 
+def test_weighted_windows_come_only_from_weighted_contexts(reach4):
+    data = load_contexts([reach4])
+    assert data.context_sources.tolist() == [0, 0, 0, 0]
+    rng = np.random.default_rng(0)
+    whole = data.max_context_len
+    only_last = sample_windows(data, np.arange(4), 8, whole, rng,
+                               weights=np.array([0, 0, 0, 1.0]))
+    last = data.context_starts[3] + np.arange(whole)
+    assert np.array_equal(only_last.states, np.broadcast_to(data.states[last], (8, whole, 39)))
+    # half and half between the first and the last: both appear, the others never
+    windows = sample_windows(data, np.arange(4), 64, whole, rng,
+                             weights=np.array([0.5, 0, 0, 0.5])).states
+    contexts = [data.states[data.context_starts[c] + np.arange(whole)] for c in range(4)]
+    seen = [c for w in windows for c in range(4) if np.array_equal(w, contexts[c])]
+    assert len(seen) == 64 and set(seen) == {0, 3}
+
+
 def test_normalization_ignores_constant_dims(small_collection):
     data = load_contexts([small_collection])
     norm = Normalization.of(data, np.arange(data.num_contexts))

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 import torch
 from conftest import REPO, invoke_craft
@@ -22,6 +23,7 @@ from pipelines.pretrain import (
     RESUME_IDENTITY,
     PretrainConfig,
     model_overrides,
+    prepare_data,
     pretrain,
     warmed_lr,
 )
@@ -45,6 +47,7 @@ def test_run_writes_what_it_promises(small_collection, tmp_path):
     run = pretrain(tiny([small_collection], tmp_path / "run"))
     config = json.loads((run / "config.json").read_text())
     assert config["belief"] == "craft" and config["model_config"]["d_model"] == 32
+    assert config["data"]["window_shares"] == [1.0]
     # the goal recipe's CRAFT: reward tokens with their state, embedded wide; the joint memory
     assert {k: config["model_config"][k] for k in ("reward_state", "reward_embed_dim",
                                                    "cross_kv")} == {
@@ -168,7 +171,10 @@ def test_bad_input(small_collection, tmp_path):
     result = invoke_craft("pretrain", small_collection, "--out", tmp_path / "r3",
                           "--belief", "transformer")
     assert result.exit_code == 2 and "valid: craft" in result.stderr
-    assert not any((tmp_path / r).exists() for r in ("r1", "r2", "r3"))
+    result = invoke_craft("pretrain", small_collection, "--out", tmp_path / "r4",
+                          "--dataset-weights", "1,3")
+    assert result.exit_code == 2 and "gives 2 weights for 1 datasets" in result.stderr
+    assert not any((tmp_path / r).exists() for r in ("r1", "r2", "r3", "r4"))
 
 
 def test_probe_command_and_eval_probe(tmp_path):
@@ -207,6 +213,37 @@ def test_the_step_size_defaults_to_the_recipes_for_the_model_type(tmp_path):
     with pytest.raises(ValueError, match="lr 0.001 \\(asked 0.0001\\)"):
         check_same_settings(tmp_path, PretrainConfig(datasets=["d"], out=tmp_path).to_json(),
                             RESUME_IDENTITY, RESUME_BEFORE)
+
+
+def test_dataset_weights_set_each_datasets_share_of_windows(small_collection, reach4,
+                                                            tmp_path):
+    # small_collection's meta-episodes are 80 frames, reach4's 60: a window's length says
+    # which dataset it came from
+    datasets = [small_collection, reach4]
+    even = prepare_data(tiny(datasets, tmp_path / "a", val_fraction=0.2, context_len=None))
+    sizes = np.bincount(even.data.context_sources[even.train], minlength=2)
+    assert even.window_shares() == pytest.approx(list(sizes / sizes.sum()))
+    weighted = prepare_data(tiny(datasets, tmp_path / "b", val_fraction=0.2, context_len=None,
+                                 dataset_weights=[1, 3]))
+    assert weighted.window_shares() == pytest.approx([0.25, 0.75])
+    rng = np.random.default_rng(0)
+    lengths = np.concatenate([weighted.train_windows(50, rng).valid.sum(1)
+                              for _ in range(40)])
+    assert set(lengths) == {60, 80} and abs(np.mean(lengths == 60) - 0.75) < 0.04
+    for bad, message in (([1], "gives 1 weights for 2 datasets"),
+                         ([1, 0], "must all be positive")):
+        with pytest.raises(ValueError, match=message):
+            tiny(datasets, tmp_path / "c", dataset_weights=bad)
+    # a resumed run keeps its weights; one from before the option drew evenly
+    recorded = tiny(datasets, tmp_path, dataset_weights=[1, 3]).to_json()
+    (tmp_path / "config.json").write_text(json.dumps(recorded))
+    with pytest.raises(ValueError, match="dataset_weights \\[1.0, 3.0\\] \\(asked None\\)"):
+        check_same_settings(tmp_path, tiny(datasets, tmp_path).to_json(), RESUME_IDENTITY,
+                            RESUME_BEFORE)
+    (tmp_path / "config.json").write_text(json.dumps(
+        {k: v for k, v in recorded.items() if k != "dataset_weights"}))
+    check_same_settings(tmp_path, tiny(datasets, tmp_path).to_json(), RESUME_IDENTITY,
+                        RESUME_BEFORE)
 
 
 def test_the_goal_recipe_builds_its_craft_architecture_and_only_for_craft(tmp_path):
