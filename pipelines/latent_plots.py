@@ -1,8 +1,9 @@
 """The belief figures of ``craft plot`` (the paper's qualitative ones), drawn from the latent
 means that ``pipelines.plots`` reads, for one run, named after it:
 
-- ``latent_pairwise-RUN.png``: each pair of latent dimensions (10 panels for 5), the mean
-  latent of every meta-episode (small dots) and of every task (large dots);
+- ``latent_pairwise-RUN.png``: each pair of latent dimensions (10 panels for 5; of a wider
+  latent, the ``PAIRWISE_DIMS`` whose task means differ most), the mean latent of every
+  meta-episode (small dots) and of every task (large dots);
 - ``latent_umap-RUN.png``: a 3-D UMAP projection of the latent means of every step, with one
   Gaussian ellipsoid (one standard deviation) per task;
 - ``latent_heatmap-RUN.png``: the mean latent of each task, tasks x dimensions.
@@ -19,6 +20,8 @@ import numpy as np
 
 DPI = 200  # every figure of craft plot, the learning curves' too
 MAX_POINTS_PER_TASK = 400  # UMAP input per task: its cost grows with the points, not the tasks
+# dimensions in the pairwise figure: 10 panels; a 16-dimensional latent's 120 would fill no page
+PAIRWISE_DIMS = 5
 
 
 @dataclass
@@ -65,7 +68,8 @@ def plot_pairwise(latents: Latents, colours: dict[str, tuple], path: Path, name:
     import matplotlib.pyplot as plt
 
     dims = latents.mu.shape[1]
-    pairs = list(itertools.combinations(range(dims), 2))
+    shown = spread_dims(latents, PAIRWISE_DIMS)
+    pairs = list(itertools.combinations(shown, 2))
     cols = min(5, len(pairs))
     rows = -(-len(pairs) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(2.6 * cols + 2.3, 2.5 * rows + 0.6),
@@ -86,14 +90,26 @@ def plot_pairwise(latents: Latents, colours: dict[str, tuple], path: Path, name:
         ax.grid(alpha=0.3)
     for ax in axes.flat[len(pairs):]:
         ax.set_visible(False)
-    fig.suptitle(f"Mean latent per task (large) and per meta-episode (small), every pair of "
-                 f"dimensions — {name}\n{latents.source}", fontsize=10)
+    which = ("every pair of dimensions" if len(shown) == dims else
+             f"each pair of the {len(shown)} of {dims} dimensions whose task means differ most")
+    fig.suptitle(f"Mean latent per task (large) and per meta-episode (small), {which} — "
+                 f"{name}\n{latents.source}", fontsize=10)
     right = 1 - 2.3 / (2.6 * cols + 2.3)  # room for the task legend
     fig.tight_layout(rect=(0, 0, right, 1))
     _task_legend(fig, colours, right)
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
     return path
+
+
+def spread_dims(latents: Latents, k: int) -> list[int]:
+    """The ``k`` latent dimensions (in index order) whose task means vary most across the tasks:
+    the ones that tell tasks apart. All of them where there are no more than ``k``."""
+    dims = latents.mu.shape[1]
+    if dims <= k:
+        return list(range(dims))
+    means = np.stack([latents.mu[latents.tasks == t].mean(0) for t in latents.task_order])
+    return sorted(np.argsort(-means.var(0), kind="stable")[:k].tolist())
 
 
 def _subsample(latents: Latents, per_task: int, seed: int) -> tuple[np.ndarray, np.ndarray]:

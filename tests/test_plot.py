@@ -192,6 +192,25 @@ def test_belief_figures_from_a_dataset(runs, small_collection, tmp_path):
     assert np.isfinite(latents.mu).all() and latents.mu.std() > 0
 
 
+def test_the_pairwise_figure_of_a_wide_latent_shows_the_dimensions_that_tell_tasks_apart(
+        tmp_path):
+    from pipelines.latent_plots import Latents, plot_pairwise, spread_dims, task_colours
+
+    rng = np.random.default_rng(0)
+    order = ["a", "b", "c"]
+    tasks = np.repeat(order, 40)
+    mu = rng.normal(0, 0.1, (120, 16))
+    for d, scale in ((2, 3.0), (7, 2.0), (9, 1.5), (11, 1.0), (14, 0.8)):
+        mu[:, d] += scale * (np.searchsorted(order, tasks) - 1)
+    latents = Latents(mu=mu, tasks=tasks, contexts=np.repeat(np.arange(6), 20),
+                      task_order=order, source="hand-made")
+    assert spread_dims(latents, 5) == [2, 7, 9, 11, 14]
+    assert spread_dims(latents, 16) == list(range(16))
+    path = plot_pairwise(latents, task_colours(order), tmp_path / "pairs.png", "wide")
+    width, height = Image.open(path).size
+    assert height < width  # 10 panels in 2 rows of 5, as a 5-dimensional latent's
+
+
 def test_belief_figures_from_rollouts_of_a_finetune_run(tmp_path):
     from pipelines.rl.finetune import FinetuneConfig, finetune
 
