@@ -33,17 +33,18 @@ import sys
 import time
 from pathlib import Path
 
-from craft_model.configuration_craft import CraftConfig
+from craft_model import MODEL_TYPES
 from pipelines.pretrain import RECIPE_MODEL
 
 # name -> (belief, pretrain flags). "paper" is the paper's ELBO as `craft pretrain --recipe
 # paper` trains it; the others change one lever at a time or combine the ones that helped.
 # CRAFT's "recipe*" rows ran at the paper's step size, CRAFT's default before the sweep moved
 # it to 1e-4 ("recipe-lr1e-4"): they keep it, so each row reruns as it ran. Today's default on a
-# relabelled collection is "recipe-relabel-goal10-joint-rstate-wide" (`paper_architecture`).
+# relabelled collection is "recipe-relabel-goal10-joint-rstate-wide-latent16" for CRAFT and
+# "gru-recipe-relabel-goal10-latent16" for the GRU (`paper_architecture`).
 AT_PAPER_LR = ["--lr", "1e-3"]
-# the goal recipe's flags and CRAFT architecture, named in full (today's default on a
-# relabelled collection)
+# the goal recipe's flags and CRAFT's reward tokens and memory, named in full (today's default
+# on a relabelled collection, with a latent of 5 dimensions where 16 are today's)
 JOINT_RSTATE_WIDE = ["--relabel", "--goal-weight", "10", "--model", "cross_kv=joint", "--model",
                      "reward_state=true", "--model", "reward_embed_dim=256"]
 SETTINGS: dict[str, tuple[str, list[str]]] = {
@@ -133,6 +134,17 @@ SETTINGS: dict[str, tuple[str, list[str]]] = {
     # ... at 3e-4 with a 16-dimensional latent (what ML-10's task identity needed)
     "recipe-relabel-goal10-joint-rstate-wide-lr3e-4-latent16": ("craft", [
         *JOINT_RSTATE_WIDE, "--lr", "3e-4", "--model", "latent_dim=16"]),
+    # ... and at the default 1e-4 (the measurement behind making 16 the recipe's default)
+    "recipe-relabel-goal10-joint-rstate-wide-latent16": ("craft", [
+        *JOINT_RSTATE_WIDE, "--model", "latent_dim=16"]),
+    # the issue's check draws as many scripted as random-policy windows, and scripted
+    # meta-episodes pull a belief towards reading the states: the second DATASET (the
+    # random-policy collection, as docs/belief_recipe.md orders them) weighed 3 to 1
+    "recipe-relabel-goal10-joint-rstate-wide-latent16-random3": ("craft", [
+        *JOINT_RSTATE_WIDE, "--model", "latent_dim=16", "--dataset-weights", "1,3"]),
+    "gru-recipe-relabel-goal10-latent16-random3": ("gru", [
+        "--relabel", "--goal-weight", "10", "--model", "latent_dim=16", "--dataset-weights",
+        "1,3"]),
     # the two halves of the last setting apart: the state in the paper's narrow embedding,
     # and the wide embedding of the paper's (rho_t, reset_t)
     "recipe-relabel-goal10-joint-rstate": ("craft", ["--relabel", "--goal-weight", "10",
@@ -152,14 +164,14 @@ def probe_positions(horizon: int) -> list[int]:
     return sorted({2, 10, H // 3, 2 * H // 3, H - 1, H, H + 1, H + H // 2, 2 * H - 1})
 
 
-def paper_architecture(flags: list[str]) -> list[str]:
-    """``--model`` flags that set each field of the goal recipe's CRAFT architecture
-    (``RECIPE_MODEL``) that ``flags`` leave unnamed to the paper's value (``CraftConfig``'s
+def paper_architecture(belief: str, flags: list[str]) -> list[str]:
+    """``--model`` flags that set each field of the goal recipe's architecture for ``belief``
+    (``RECIPE_MODEL``) that ``flags`` leave unnamed to the paper's value (the model config's
     default)."""
     named = {flags[i + 1].partition("=")[0] for i, f in enumerate(flags[:-1]) if f == "--model"}
-    paper = {f.name: f.default for f in dataclasses.fields(CraftConfig)}
+    paper = {f.name: f.default for f in dataclasses.fields(MODEL_TYPES[belief][0])}
     out = []
-    for key in RECIPE_MODEL["goal"]["craft"]:
+    for key in RECIPE_MODEL["goal"].get(belief, {}):
         if key not in named:
             value = paper[key]
             out += ["--model", f"{key}={value if isinstance(value, str) else json.dumps(value)}"]
@@ -172,11 +184,12 @@ def run_setting(name: str, args: argparse.Namespace) -> dict:
     craft = [sys.executable, "-m", "cli.main"]
     env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
     # each row as it ran: no relabels and no goal supervision unless its flags name them (craft
-    # pretrain's defaults turn both on where the collections carry relabels), and CRAFT with
-    # the paper's reward tokens and memory unless they do (the goal recipe's since this sweep)
+    # pretrain's defaults turn both on where the collections carry relabels), and each model
+    # with the paper's architecture (CRAFT's reward tokens and memory, the latent's size) where
+    # its flags do not name the goal recipe's, which came after most rows ran
     flags = [*flags, *([] if "--relabel" in flags else ["--no-relabel"]),
              *([] if "--goal-weight" in flags else ["--goal-weight", "0"]),
-             *(paper_architecture(flags) if belief == "craft" else [])]
+             *paper_architecture(belief, flags)]
     tick = time.perf_counter()
     if not (run / "eval.json").exists():
         subprocess.run([*craft, "pretrain", *map(str, args.train), "--out", str(run),

@@ -62,8 +62,9 @@ from pipelines.rl import oracle_label
 
 REPO = Path(__file__).resolve().parents[1]
 # belief key -> (model type, extra `craft pretrain` flags); each is pretrained into
-# OUT/TASK/pretrain-KEY with the goal recipe and these flags, CRAFT with the paper's reward
-# tokens and memory (`paper_architecture`), as docs/learning_check.md's rows ran
+# OUT/TASK/pretrain-KEY with the goal recipe and these flags, each model with the paper's
+# architecture (CRAFT's reward tokens and memory, the latent's 5 dimensions:
+# `paper_architecture`), as docs/learning_check.md's rows ran
 BELIEFS = {
     # the paper's step size, CRAFT's default when docs/learning_check.md's craft rows ran
     "craft": ("craft", ["--lr", "1e-3"]),
@@ -358,7 +359,7 @@ def prepare(task: str, out: Path, systems: list[str], args, log: Path) -> dict[s
     run_all([["pretrain", *data(b), "--out", beliefs[b], "--belief", BELIEFS[b][0],
               "--steps", args.pretrain_steps, "--batch-size", 10, "--checkpoint-every", 100,
               "--seed", args.seed, "--quiet", *BELIEFS[b][1],
-              *(paper_architecture(BELIEFS[b][1]) if BELIEFS[b][0] == "craft" else []),
+              *paper_architecture(*BELIEFS[b]),
               *(["--resume"] if beliefs[b].exists() else [])]
              for b in wanted if not (beliefs[b] / "eval.json").exists()], args.jobs, log)
     return beliefs

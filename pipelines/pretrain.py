@@ -79,9 +79,15 @@ RECIPES: dict[str, dict] = {
 # --decode and --model). Under "goal", CRAFT's reward tokens carry the state each reward was
 # earned at, through an embedding as wide as the model, and its cross-attention reads keys and
 # values from both streams: a belief that reads a wandering arm's rewards, where the paper's
-# tokens (rho_t, reset_t) read almost nothing of them (docs/belief_recipe.md).
+# tokens (rho_t, reset_t) read almost nothing of them. Its latent, the GRU's and VariBAD's has
+# 16 dimensions, not 5: with 5 none of them read ML-10's task across the episode reset as well
+# as the states' own history does, with 16 each did, on every seed measured, and CRAFT and the
+# GRU read a single task's goal as well or better (docs/belief_recipe.md). craft-sd was not
+# measured: its own.
 RECIPE_MODEL: dict[str, dict[str, dict]] = {
-    "goal": {"craft": {"reward_state": True, "reward_embed_dim": 256, "cross_kv": "joint"}},
+    "goal": {"craft": {"reward_state": True, "reward_embed_dim": 256, "cross_kv": "joint",
+                       "latent_dim": 16},
+             "gru": {"latent_dim": 16}, "varibad": {"latent_dim": 16}},
 }
 PAPER_LR = 1e-3  # the belief's Adam step size in the paper's table
 # A recipe's step size per model type, where it is not the paper's. Under "goal", CRAFT at 1e-4
@@ -474,7 +480,8 @@ def _pretrain(config: PretrainConfig, ranks: Ranks, device: torch.device) -> Pat
                      "train_views": len(prepared.train) if prepared.train_views is None
                      else len(prepared.train_views[1]),
                      "context_len": prepared.context_len,
-                     "window_shares": prepared.window_shares(),  # in the datasets' order
+                     # in the datasets' order
+                     "window_shares": [round(x, 6) for x in prepared.window_shares()],
                      "tasks": sorted(set(prepared.data.context_tasks))},
             "trained_on": belief.trained_on,
             "device": str(device), "world_size": ranks.world_size,

@@ -48,10 +48,11 @@ def test_run_writes_what_it_promises(small_collection, tmp_path):
     config = json.loads((run / "config.json").read_text())
     assert config["belief"] == "craft" and config["model_config"]["d_model"] == 32
     assert config["data"]["window_shares"] == [1.0]
-    # the goal recipe's CRAFT: reward tokens with their state, embedded wide; the joint memory
+    # the goal recipe's CRAFT: reward tokens with their state, embedded wide; the joint
+    # memory; a 16-dimensional latent
     assert {k: config["model_config"][k] for k in ("reward_state", "reward_embed_dim",
-                                                   "cross_kv")} == {
-        "reward_state": True, "reward_embed_dim": 256, "cross_kv": "joint"}
+                                                   "cross_kv", "latent_dim")} == {
+        "reward_state": True, "reward_embed_dim": 256, "cross_kv": "joint", "latent_dim": 16}
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     train = [x for x in lines if "loss" in x]
     assert [x["step"] for x in train] == [2, 4, 6]
@@ -246,20 +247,28 @@ def test_dataset_weights_set_each_datasets_share_of_windows(small_collection, re
                         RESUME_BEFORE)
 
 
-def test_the_goal_recipe_builds_its_craft_architecture_and_only_for_craft(tmp_path):
+def test_the_goal_recipe_builds_its_architecture_per_model_type(tmp_path):
     def overrides(**kw):
         return model_overrides(PretrainConfig(datasets=["d"], out=tmp_path, **kw))
 
-    recipe = {"reward_state": True, "reward_embed_dim": 256, "cross_kv": "joint"}
-    assert recipe.items() <= overrides().items()
-    # the paper's ELBO keeps the paper's CRAFT; the GRU (which has a reward_embed_dim too),
-    # VariBAD and craft-sd, whose architectures were not measured, keep their own
-    for kw in ({"recipe": "paper"}, {"belief": "gru"}, {"belief": "varibad"},
-               {"belief": "craft-sd"}):
-        assert not set(recipe) & set(overrides(**kw)), kw
+    craft = {"reward_state": True, "reward_embed_dim": 256, "cross_kv": "joint",
+             "latent_dim": 16}
+    assert craft.items() <= overrides().items()
+    # the GRU's and VariBAD's latents are as wide; their reward embeddings (a field of the
+    # same name) their own
+    for belief in ("gru", "varibad"):
+        theirs = overrides(belief=belief)
+        assert theirs["latent_dim"] == 16 and not {"reward_state", "reward_embed_dim",
+                                                   "cross_kv"} & set(theirs)
+    # the paper's ELBO keeps the paper's models; craft-sd, whose architecture was not
+    # measured, its own
+    for kw in ({"recipe": "paper"}, {"recipe": "paper", "belief": "gru"},
+               {"recipe": "paper", "belief": "varibad"}, {"belief": "craft-sd"}):
+        assert not set(craft) & set(overrides(**kw)), kw
     # --model wins over the recipe, field by field
-    mine = overrides(model={"reward_state": False})
-    assert mine["reward_state"] is False and mine["cross_kv"] == "joint"
+    mine = overrides(model={"reward_state": False, "latent_dim": 5})
+    assert mine["reward_state"] is False and mine["latent_dim"] == 5
+    assert mine["cross_kv"] == "joint"
 
 
 def test_a_run_from_before_the_recipe_resumes_as_the_paper_elbo_it_was(tmp_path):

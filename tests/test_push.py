@@ -63,7 +63,7 @@ def test_folder_and_card_of_a_pretraining_run(pretrain_run, reach4, monkeypatch)
         assert card.startswith("---\nlibrary_name: craft\n")
         assert f"# {REPO_ID}" in card and "of type `craft`" in card
         assert "reads states and rewards only" in card
-        assert "| `d_model` | 16 |" in card and "| `latent_dim` | 5 |" in card
+        assert "| `d_model` | 16 |" in card and "| `latent_dim` | 16 |" in card
         assert "`craft pretrain`, checkpoint `step-0000004`" in card
         assert f"| frames | {config['data']['frames']:,} |" in card
         assert "`reach4` (local)" in card and "reach-v3" in card
