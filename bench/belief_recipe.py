@@ -142,6 +142,8 @@ SETTINGS: dict[str, tuple[str, list[str]]] = {
     # random-policy collection, as docs/belief_recipe.md orders them) weighed 3 to 1
     "recipe-relabel-goal10-joint-rstate-wide-latent16-random3": ("craft", [
         *JOINT_RSTATE_WIDE, "--model", "latent_dim=16", "--dataset-weights", "1,3"]),
+    "recipe-relabel-goal10-joint-rstate-wide-latent16-random9": ("craft", [
+        *JOINT_RSTATE_WIDE, "--model", "latent_dim=16", "--dataset-weights", "1,9"]),
     "gru-recipe-relabel-goal10-latent16-random3": ("gru", [
         "--relabel", "--goal-weight", "10", "--model", "latent_dim=16", "--dataset-weights",
         "1,3"]),
