@@ -1,0 +1,74 @@
+"""A diagnosis, not a recipe: pretrain on some collections with the states' and the reward's
+normalisation statistics of others, to see whether the statistics are what a mix of data does
+to a belief.
+
+`craft pretrain` normalises every input and target with one set of statistics, those of all
+its training frames. Beside scripted meta-episodes (rewards near 10) a random arm's rewards
+(near 1) are a narrow band in those units. This script runs `craft pretrain`'s own code on
+``--train`` with the statistics (state mean and std, reward mean and std) of ``--stats``
+instead; everything else, the goal's statistics included, is the training data's. The belief
+stores the statistics it was trained with, so ``craft probe RUN DATASET`` scores it as it
+learnt.
+
+    python bench/normalisation_swap.py --train runs/ml1/train-random-k4 \\
+      --stats runs/ml1/train-scripted-k4 runs/ml1/train-random-k4 \\
+      --out runs/ml1/k4-random-only-mix-stats --steps 1500 --batch-size 8 --seed 0 \\
+      --model latent_dim=5
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+import pipelines.pretrain as pretraining
+from craft_data.contexts import Normalization, load_contexts
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--train", nargs="+", required=True, help="the collections to train on")
+    parser.add_argument("--stats", nargs="+", required=True,
+                        help="the collections whose statistics the belief normalises with")
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--steps", type=int, default=1500)
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--model", action="append", default=[], help="KEY=VALUE, as craft's")
+    args = parser.parse_args()
+
+    stats_data = load_contexts(args.stats)
+    stats = Normalization.of(stats_data, np.arange(stats_data.num_contexts))
+    prepare = pretraining.prepare_data
+
+    def prepare_with_stats(config):
+        prepared = prepare(config)
+        prepared.norm = dataclasses.replace(
+            prepared.norm, state_mean=stats.state_mean, state_std=stats.state_std,
+            reward_mean=stats.reward_mean, reward_std=stats.reward_std)
+        return prepared
+
+    pretraining.prepare_data = prepare_with_stats  # _pretrain looks it up at call time
+    model = {k: json.loads(v) for k, _, v in (m.partition("=") for m in args.model)}
+    config = pretraining.PretrainConfig(
+        datasets=args.train, out=args.out, steps=args.steps, batch_size=args.batch_size,
+        seed=args.seed, checkpoint_every=args.steps, model=model, device="cpu",
+        show_progress=False)
+    run = pretraining.pretrain(config)
+    (run / "stats_from.json").write_text(json.dumps({
+        "stats": args.stats, "reward_mean": stats.reward_mean, "reward_std": stats.reward_std,
+        "trained_reward_std": Normalization.of(*_all(args.train)).reward_std}, indent=1))
+    print(f"run in {run} (the statistics of {', '.join(args.stats)})")
+
+
+def _all(datasets: list[str]):
+    data = load_contexts(datasets)
+    return data, np.arange(data.num_contexts)
+
+
+if __name__ == "__main__":
+    main()
