@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 import pipelines.pretrain as pretraining
+from cli.main import parse_overrides
 from craft_data.contexts import Normalization, load_contexts
 
 
@@ -44,16 +45,18 @@ def main() -> None:
     stats_data = load_contexts(args.stats)
     stats = Normalization.of(stats_data, np.arange(stats_data.num_contexts))
     prepare = pretraining.prepare_data
+    own = {}  # the training data's own statistics, for the record
 
     def prepare_with_stats(config):
         prepared = prepare(config)
+        own["reward_std"] = prepared.norm.reward_std
         prepared.norm = dataclasses.replace(
             prepared.norm, state_mean=stats.state_mean, state_std=stats.state_std,
             reward_mean=stats.reward_mean, reward_std=stats.reward_std)
         return prepared
 
     pretraining.prepare_data = prepare_with_stats  # _pretrain looks it up at call time
-    model = {k: json.loads(v) for k, _, v in (m.partition("=") for m in args.model)}
+    model = parse_overrides(args.model)
     config = pretraining.PretrainConfig(
         datasets=args.train, out=args.out, steps=args.steps, batch_size=args.batch_size,
         seed=args.seed, checkpoint_every=args.steps, model=model, device="cpu",
@@ -61,13 +64,8 @@ def main() -> None:
     run = pretraining.pretrain(config)
     (run / "stats_from.json").write_text(json.dumps({
         "stats": args.stats, "reward_mean": stats.reward_mean, "reward_std": stats.reward_std,
-        "trained_reward_std": Normalization.of(*_all(args.train)).reward_std}, indent=1))
+        "own_reward_std": own["reward_std"]}, indent=1))
     print(f"run in {run} (the statistics of {', '.join(args.stats)})")
-
-
-def _all(datasets: list[str]):
-    data = load_contexts(datasets)
-    return data, np.arange(data.num_contexts)
 
 
 if __name__ == "__main__":
