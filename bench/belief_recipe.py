@@ -147,6 +147,13 @@ SETTINGS: dict[str, tuple[str, list[str]]] = {
     "gru-recipe-relabel-goal10-latent16-random3": ("gru", [
         "--relabel", "--goal-weight", "10", "--model", "latent_dim=16", "--dataset-weights",
         "1,3"]),
+    # rewards read and decoded as sign(r) log(1 + |r|): one normalisation that suits a random
+    # arm's rewards (about 1.4) and a scripted arm's (about 8.5) at once
+    "recipe-relabel-goal10-joint-rstate-wide-latent16-symlog": ("craft", [
+        *JOINT_RSTATE_WIDE, "--model", "latent_dim=16", "--model", "reward_scale=symlog"]),
+    "gru-recipe-relabel-goal10-latent16-symlog": ("gru", [
+        "--relabel", "--goal-weight", "10", "--model", "latent_dim=16", "--model",
+        "reward_scale=symlog"]),
     # the two halves of the last setting apart: the state in the paper's narrow embedding,
     # and the wide embedding of the paper's (rho_t, reset_t)
     "recipe-relabel-goal10-joint-rstate": ("craft", ["--relabel", "--goal-weight", "10",

@@ -17,6 +17,7 @@ rewards the same steps would have earned under K other variations' goals of the 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -149,7 +150,10 @@ class Normalization:
     goal_std: np.ndarray | None = None
 
     @classmethod
-    def of(cls, data: ContextData, contexts: np.ndarray) -> Normalization:
+    def of(cls, data: ContextData, contexts: np.ndarray,
+           reward_transform: Callable[[np.ndarray], np.ndarray] | None = None) -> Normalization:
+        """The statistics of ``contexts``' frames; the reward's of ``reward_transform(r)``
+        where given (the scale a model reads its rewards on), of r otherwise."""
         frames = data.frame_indices(contexts)
         goal_mean = goal_std = None
         if data.goals is not None and np.isfinite(data.goals[frames]).all():
@@ -158,6 +162,8 @@ class Normalization:
             goal_std = np.where(goal_std < 1e-6, 1.0, goal_std).astype(np.float32)
         states = data.states[frames].astype(np.float64)
         rewards = data.next_rewards[frames].astype(np.float64)
+        if reward_transform is not None:
+            rewards = np.asarray(reward_transform(rewards), np.float64)
         # constant dims (the zeroed goal) keep std 1: normalising them must not divide by zero
         std = states.std(0)
         std[std < 1e-6] = 1.0

@@ -22,7 +22,13 @@ from craft_model.configuration_belief import BeliefConfig
 from craft_model.configuration_craft import CraftConfig
 from craft_model.configuration_gru import GRUConfig
 from craft_model.configuration_varibad import VariBADConfig
-from craft_model.modeling_belief import BeliefCache, BeliefModel, arrival_rewards
+from craft_model.modeling_belief import (
+    BeliefCache,
+    BeliefModel,
+    arrival_rewards,
+    scale_rewards,
+    unscale_rewards,
+)
 from craft_model.modeling_craft import CraftBelief
 from craft_model.modeling_gru import GRUBelief
 from craft_model.modeling_varibad import VariBADBelief
@@ -43,4 +49,6 @@ __all__ = [
     "load_belief",
     "needs_actions",
     "save_belief",
+    "scale_rewards",
+    "unscale_rewards",
 ]

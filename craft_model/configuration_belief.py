@@ -7,6 +7,7 @@ from dataclasses import dataclass
 DECODE_MODES = ("next", "all")
 KL_TARGETS = ("prior", "previous")
 REWARD_TARGETS = ("normalized", "raw")
+REWARD_SCALES = ("linear", "symlog")
 
 
 def require_positive(name: str, value: int | float) -> None:
@@ -47,6 +48,11 @@ class BeliefConfig:
     # "normalized": decode (r - mean) / std (the paper's ELBO as we read it); "raw": decode r,
     # which weighs the reward term std^2 times more against the KL
     reward_targets: str = "normalized"
+    # "linear": the model reads (and decodes) r, normalised (the paper); "symlog": it reads and
+    # decodes sign(r) log(1 + |r|), normalised by that's statistics (DreamerV3's symlog), so
+    # that collections whose rewards sit far apart (a wandering arm's about 1.4, a scripted
+    # arm's near the goal about 10) both reach the model with their differences legible
+    reward_scale: str = "linear"
     beta_reward: float = 10.0
     beta_state: float = 200.0
     beta_kl: float = 0.1
@@ -83,6 +89,9 @@ class BeliefConfig:
         if self.reward_targets not in REWARD_TARGETS:
             raise ValueError(f"reward_targets must be one of {REWARD_TARGETS}, got "
                              f"{self.reward_targets!r}")
+        if self.reward_scale not in REWARD_SCALES:
+            raise ValueError(f"reward_scale must be one of {REWARD_SCALES}, got "
+                             f"{self.reward_scale!r}")
         for name in ("beta_reward", "beta_state", "beta_kl", "beta_goal"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or value < 0:

@@ -66,6 +66,29 @@ def arrival_rewards(next_rewards: Tensor, resets: Tensor) -> Tensor:
     return shifted.masked_fill(resets.bool(), 0.0)
 
 
+def scale_rewards(rewards: Tensor, scale: str) -> Tensor:
+    """Rewards on the scale a belief with ``reward_scale=scale`` reads and decodes them, before
+    normalisation: ``"linear"`` r itself, ``"symlog"`` sign(r) log(1 + |r|). Its normalisation
+    statistics are those of these values (``BeliefModel.set_normalization``).
+
+        scale_rewards(torch.tensor([-9.0, 0.0, 9.0]), "symlog")  # tensor([-2.30, 0.00, 2.30])
+    """
+    if scale == "linear":
+        return rewards
+    if scale == "symlog":
+        return torch.sign(rewards) * torch.log1p(rewards.abs())
+    raise ValueError(f"unknown reward scale {scale!r}")
+
+
+def unscale_rewards(scaled: Tensor, scale: str) -> Tensor:
+    """The inverse of :func:`scale_rewards`."""
+    if scale == "linear":
+        return scaled
+    if scale == "symlog":
+        return torch.sign(scaled) * torch.expm1(scaled.abs())
+    raise ValueError(f"unknown reward scale {scale!r}")
+
+
 def mlp(in_dim: int, layers: Sequence[int], out_dim: int) -> nn.Sequential:
     modules: list[nn.Module] = []
     for width in layers:
@@ -189,7 +212,9 @@ class BeliefModel(nn.Module):
                           goal_mean: StatLike | None = None,
                           goal_std: StatLike | None = None) -> None:
         """Set the statistics that map raw states and rewards to the model's inputs (and raw
-        goals to its goal decoder's targets).
+        goals to its goal decoder's targets). The reward's are those of the rewards on the
+        model's ``reward_scale`` (``scale_rewards(r, config.reward_scale)``), r's own for the
+        default ``"linear"``.
 
         Array-likes (tensors, numpy arrays, lists); any left None keeps its value. State
         stats are (S,), reward stats scalars, goal stats (goal_dim,) and only for a model with
@@ -223,7 +248,8 @@ class BeliefModel(nn.Module):
         return (states - self.state_mean) / self.state_std
 
     def _norm_rewards(self, rewards: Tensor) -> Tensor:
-        return (rewards - self.reward_mean) / self.reward_std
+        return (scale_rewards(rewards, self.config.reward_scale) - self.reward_mean) \
+            / self.reward_std
 
     def reward_target(self, rewards: Tensor) -> Tensor:
         """What the reward decoder is trained to output for raw rewards (``reward_targets``)."""
@@ -235,7 +261,8 @@ class BeliefModel(nn.Module):
         """Raw rewards from the reward decoder's scale: the inverse of ``reward_target``."""
         if self.config.reward_targets == "raw":
             return targets
-        return targets * self.reward_std + self.reward_mean
+        return unscale_rewards(targets * self.reward_std + self.reward_mean,
+                               self.config.reward_scale)
 
     # ---------------------------------------------------------------- subclass interface
 

@@ -25,7 +25,7 @@ from torch import Tensor, nn
 
 from craft_model.configuration_craft import CraftConfig
 from craft_model.fused_step import FusedStep, FusedWeights, default_step_threads, fused_weights
-from craft_model.modeling_belief import BeliefCache, BeliefModel
+from craft_model.modeling_belief import BeliefCache, BeliefModel, scale_rewards
 
 CACHE_CHUNK = 256  # first cache capacity; it doubles when full
 GRAPH_BUCKET = 512  # on a GPU, steps attend to a multiple of this many slots (one graph each)
@@ -513,6 +513,8 @@ class CraftBelief(BeliefModel):
             return super().step(cache, state, arrival_reward, reset, action)
         self._check_step(cache, state, arrival_reward, reset)
         threads = self.step_threads or default_step_threads()
+        # the kernel normalises what it is given with the statistics of the scaled rewards
+        arrival_reward = scale_rewards(arrival_reward, self.config.reward_scale)
         belief = cache.fused(state, arrival_reward, reset, cache.lengths, weights, threads)
         if belief is None:  # a row past the buffers' capacity: nothing was stepped
             self._check_context_len(cache.fused.needed)

@@ -41,6 +41,7 @@ from craft_model import (
     load_belief,
     needs_actions,
     save_belief,
+    scale_rewards,
 )
 from pipelines.config_file import check_at_least
 from pipelines.distributed import Ranks, weights_digest
@@ -273,7 +274,8 @@ def prepare_data(config: PretrainConfig) -> PretrainData:
     # and the statistics are those of the training contexts' own rewards: relabels of the same
     # task have the same reward function, and so about the same scale.
     views = data.views(train, np.unique(data.context_groups[val])) if config.relabel else None
-    prepared = PretrainData(data, train, val, Normalization.of(data, train), context_len, views)
+    norm = Normalization.of(data, train, reward_transform=reward_transform(config))
+    prepared = PretrainData(data, train, val, norm, context_len, views)
     if config.dataset_weights is not None:
         prepared.train_weights = entry_weights(data.context_sources[prepared.train_entries()],
                                                config.dataset_weights, config.datasets)
@@ -309,6 +311,14 @@ def model_overrides(config: PretrainConfig) -> dict:
     return {**RECIPES[config.recipe], **RECIPE_MODEL.get(config.recipe, {}).get(config.belief, {}),
             **({} if config.decode is None else {"decode": config.decode}), **goal,
             **config.model}
+
+
+def reward_transform(config: PretrainConfig):
+    """The rewards' scale the run's model reads them on (its ``reward_scale``), as a function
+    of numpy arrays for the normalisation statistics."""
+    scale = model_overrides(config).get("reward_scale",
+                                        MODEL_TYPES[config.belief][0].reward_scale)
+    return lambda rewards: scale_rewards(torch.from_numpy(rewards), scale).numpy()
 
 
 def build_model(config: PretrainConfig, prepared: PretrainData) -> BeliefModel:

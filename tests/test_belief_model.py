@@ -394,6 +394,37 @@ def test_reward_targets_raw_or_normalised(targets):
     assert belief.reward_from_target(belief.reward_target(r)).item() == 6.0
 
 
+@pytest.mark.parametrize("name", MODELS)
+def test_symlog_rewards_are_read_and_decoded_on_their_scale(name):
+    """A model with ``reward_scale="symlog"`` equals the same weights on the linear scale given
+    sign(r) log(1 + |r|); its decoder's targets are those, normalised, and invert to r."""
+    states, next_rewards, resets, actions = context(B=2, T=12)
+    next_rewards = next_rewards * 5  # past |r| = 1, where symlog is not near the identity
+    symlog = tiny(name, reward_scale="symlog")
+    linear = tiny(name)
+    for belief in (symlog, linear):
+        belief.set_normalization(reward_mean=0.3, reward_std=1.5)
+    rho = arrival_rewards(next_rewards, resets)
+    squashed = torch.sign(rho) * torch.log1p(rho.abs())
+    for x, y in zip(symlog.infer(states, rho, resets, actions),
+                    linear.infer(states, squashed, resets, actions), strict=True):
+        torch.testing.assert_close(x, y, rtol=0, atol=1e-5)
+    caches = symlog.start(2), linear.start(2)
+    for t in range(3):  # the rollouts' step too
+        for x, y in zip(symlog.step(caches[0], states[:, t], rho[:, t], resets[:, t],
+                                    actions[:, t]),
+                        linear.step(caches[1], states[:, t], squashed[:, t], resets[:, t],
+                                    actions[:, t]), strict=True):
+            torch.testing.assert_close(x, y, rtol=0, atol=1e-5)
+    r = torch.tensor([-20.0, 0.0, 9.0])
+    torch.testing.assert_close(symlog.reward_target(r),
+                               (torch.sign(r) * torch.log1p(r.abs()) - 0.3) / 1.5)
+    torch.testing.assert_close(symlog.reward_from_target(symlog.reward_target(r)), r)
+    assert not torch.allclose(symlog.reward_target(r), linear.reward_target(r))
+    with pytest.raises(ValueError, match="reward_scale must be one of"):
+        tiny(name, reward_scale="log")
+
+
 def test_reward_decoder_reads_the_next_state_only_when_asked():
     states, _, _, _ = context(B=1, T=3)
     b = torch.zeros(1, 5)

@@ -271,3 +271,19 @@ def test_a_bfloat16_cache_stores_what_torch_rounds_to():
     buf = np.zeros((1, 1, 2, 1, 4), np.uint16)
     fused_step._write(buf, 0, np.zeros(1, np.int64), nan, nan)
     assert torch.from_numpy(buf.view(np.int16)).view(torch.bfloat16).float().isnan().all()
+
+
+def test_fused_step_reads_rewards_on_the_models_scale():
+    """With ``reward_scale="symlog"`` the kernel is given sign(r) log(1 + |r|), as the op-by-op
+    step and the full pass read them."""
+    belief = belief_with(reward_scale="symlog")
+    states, rho, resets = frames(3, 20)
+    rho = rho * 10 - 3  # of both signs, and past 1, where symlog is not the identity
+    fused, _ = stepped(belief, "auto", None, states, rho, resets)
+    ops, _ = stepped(belief, "ops", None, states, rho, resets)
+    torch.testing.assert_close(fused, ops, rtol=0, atol=1e-5)
+    mu, std = belief.infer(states, rho, resets)
+    torch.testing.assert_close(fused, torch.cat([mu, std], -1), rtol=0, atol=1e-5)
+    belief.config.reward_scale = "linear"  # the same weights, reading r itself
+    linear, _ = stepped(belief, "auto", None, states, rho, resets)
+    assert (linear - fused).abs().max() > 1e-3

@@ -207,6 +207,11 @@ def test_a_held_out_variations_goal_stays_out_of_training(relabelled, tmp_path):
     # the statistics are the training contexts' own rewards'
     frames = data.frame_indices(prepared.train)
     assert prepared.norm.reward_mean == pytest.approx(float(data.next_rewards[frames].mean()))
+    # ... on the scale the model reads them on
+    config.model = {"reward_scale": "symlog"}
+    squashed = np.log1p(data.next_rewards[frames].astype(np.float64))  # rewards >= 0
+    assert prepare_data(config).norm.reward_mean == pytest.approx(float(squashed.mean()))
+    assert prepare_data(config).norm.reward_std == pytest.approx(float(squashed.std()))
 
 
 def test_pretrain_relabel_runs_records_and_refuses(relabelled, tmp_path):

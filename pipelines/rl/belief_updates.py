@@ -11,7 +11,7 @@ import torch
 
 from craft_data.benchmarks import ACTION_DIM, GOAL_DIM, STATE_DIM
 from craft_data.contexts import ContextData, sample_windows
-from craft_model import BeliefModel
+from craft_model import BeliefModel, scale_rewards
 from pipelines.rl.rollout import Rollout
 from pipelines.training import elbo_step, to_tensors
 
@@ -86,6 +86,7 @@ def set_normalization_from(belief: BeliefModel, rollout: Rollout) -> None:
     """A belief trained from scratch normalises with its first meta-episodes' statistics."""
     states = rollout.states.reshape(-1, STATE_DIM).astype(np.float64)
     rewards = rollout.rewards.reshape(-1).astype(np.float64)
+    rewards = scale_rewards(torch.from_numpy(rewards), belief.config.reward_scale).numpy()
     belief.set_normalization(states.mean(0), states.std(0), rewards.mean(),
                              max(rewards.std(), 1e-6))
 
