@@ -40,8 +40,8 @@ from pipelines.pretrain import RECIPE_MODEL
 # paper` trains it; the others change one lever at a time or combine the ones that helped.
 # CRAFT's "recipe*" rows ran at the paper's step size, CRAFT's default before the sweep moved
 # it to 1e-4 ("recipe-lr1e-4"): they keep it, so each row reruns as it ran. Today's default on a
-# relabelled collection is "recipe-relabel-goal10-joint-rstate-wide-latent16" for CRAFT and
-# "gru-recipe-relabel-goal10-latent16" for the GRU (`paper_architecture`).
+# relabelled collection is "recipe-relabel-goal10-joint-rstate-wide-latent16-symlog" for CRAFT
+# and "gru-recipe-relabel-goal10-latent16-symlog" for the GRU (`paper_architecture`).
 AT_PAPER_LR = ["--lr", "1e-3"]
 # the goal recipe's flags and CRAFT's reward tokens and memory, named in full (today's default
 # on a relabelled collection, with a latent of 5 dimensions where 16 are today's)
@@ -174,9 +174,9 @@ def probe_positions(horizon: int) -> list[int]:
 
 
 def paper_architecture(belief: str, flags: list[str]) -> list[str]:
-    """``--model`` flags that set each field of the goal recipe's architecture for ``belief``
-    (``RECIPE_MODEL``) that ``flags`` leave unnamed to the paper's value (the model config's
-    default)."""
+    """``--model`` flags that set each field the goal recipe sets for ``belief``'s model
+    (``RECIPE_MODEL``: its architecture, its latent's size, its rewards' scale) that ``flags``
+    leave unnamed to the paper's value (the model config's default)."""
     named = {flags[i + 1].partition("=")[0] for i, f in enumerate(flags[:-1]) if f == "--model"}
     paper = {f.name: f.default for f in dataclasses.fields(MODEL_TYPES[belief][0])}
     out = []

@@ -3,11 +3,11 @@
     python bench/craft_reward_tokens.py [--batch 10] [--contexts 2 300 1000] [--threads 1]
 
 The goal recipe builds CRAFT with reward tokens that carry their state, embedded as wide as the
-model, the joint memory and a latent of 16 dimensions (``pipelines.pretrain.RECIPE_MODEL``); the
-paper's reward token is (rho_t, reset_t) through 16 hidden units, its cross-attention keys from
-the states and values from the rewards, its latent 5 dimensions. Both get the recipe's
-objective, so the architecture is the only difference. Timed, interleaved so that machine noise
-hits both alike:
+model, the joint memory, a latent of 16 dimensions and rewards on the symlog scale
+(``pipelines.pretrain.RECIPE_MODEL``); the paper's reward token is (rho_t, reset_t) through 16
+hidden units, its cross-attention keys from the states and values from the rewards, its latent
+5 dimensions, its rewards linear. Both get the recipe's objective, so the model is the only
+difference. Timed, interleaved so that machine noise hits both alike:
 
   step    one incremental belief step as ``craft finetune`` runs it (a CPU's fused kernel,
           a bfloat16 cache), ``--batch`` rows, adding token T to a cache of T - 1 (T from

@@ -63,7 +63,7 @@ from pipelines.rl import oracle_label
 REPO = Path(__file__).resolve().parents[1]
 # belief key -> (model type, extra `craft pretrain` flags); each is pretrained into
 # OUT/TASK/pretrain-KEY with the goal recipe and these flags, each model with the paper's
-# architecture (CRAFT's reward tokens and memory, the latent's 5 dimensions:
+# architecture (CRAFT's reward tokens and memory, the latent's 5 dimensions, linear rewards:
 # `paper_architecture`), as docs/learning_check.md's rows ran
 BELIEFS = {
     # the paper's step size, CRAFT's default when docs/learning_check.md's craft rows ran

@@ -83,12 +83,16 @@ RECIPES: dict[str, dict] = {
 # tokens (rho_t, reset_t) read almost nothing of them. Its latent, the GRU's and VariBAD's has
 # 16 dimensions, not 5: with 5 none of them read ML-10's task across the episode reset as well
 # as the states' own history does, with 16 each did, on every seed measured, and CRAFT and the
-# GRU read a single task's goal as well or better (docs/belief_recipe.md). craft-sd was not
-# measured: its own.
+# GRU read a single task's goal as well or better. Each reads its rewards on the symlog scale:
+# one normalisation then suits a random arm's rewards and a scripted arm's at once, where on the
+# linear scale the scripted ones set it and a random arm's reach the belief 8 times compressed;
+# every model read a random arm's goal beside scripted data better with it, and ML-10's task
+# too (docs/belief_recipe.md). craft-sd was not measured: its own.
 RECIPE_MODEL: dict[str, dict[str, dict]] = {
     "goal": {"craft": {"reward_state": True, "reward_embed_dim": 256, "cross_kv": "joint",
-                       "latent_dim": 16},
-             "gru": {"latent_dim": 16}, "varibad": {"latent_dim": 16}},
+                       "latent_dim": 16, "reward_scale": "symlog"},
+             "gru": {"latent_dim": 16, "reward_scale": "symlog"},
+             "varibad": {"latent_dim": 16, "reward_scale": "symlog"}},
 }
 PAPER_LR = 1e-3  # the belief's Adam step size in the paper's table
 # A recipe's step size per model type, where it is not the paper's. Under "goal", CRAFT at 1e-4

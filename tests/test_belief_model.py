@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 from conftest import tiny_sizes
 
 from craft_model import arrival_rewards, build_belief
 from craft_model.modeling_craft import RotaryEmbedding
+from pipelines.rl.belief_updates import set_normalization_from
+from pipelines.rl.rollout import Rollout
 
 MODELS = ["craft", "craft-sd", "gru", "varibad"]
 S, A = 6, 3
@@ -423,6 +426,22 @@ def test_symlog_rewards_are_read_and_decoded_on_their_scale(name):
     assert not torch.allclose(symlog.reward_target(r), linear.reward_target(r))
     with pytest.raises(ValueError, match="reward_scale must be one of"):
         tiny(name, reward_scale="log")
+
+
+def test_a_scratch_beliefs_first_statistics_are_those_of_its_scale():
+    """`craft finetune`'s belief from scratch normalises with its first meta-episodes'
+    statistics: of sign(r) log(1 + |r|) on the symlog scale, of r on the linear one."""
+    T, N, state_dim = 6, 2, 39
+    rewards = np.linspace(0.0, 9.0, T * N).reshape(T, N)
+    rollout = Rollout(states=np.random.default_rng(0).normal(size=(T, N, state_dim)),
+                      goals=np.zeros((T, N, 3)), rewards=rewards,
+                      success=np.zeros((T, N), bool), episode_end=np.zeros((T, N), bool),
+                      tasks=["reach-v3"] * N, variations=np.arange(N))
+    for scale, seen in (("symlog", np.log1p(rewards)), ("linear", rewards)):
+        belief = build_belief("gru", state_dim=state_dim, reward_scale=scale, **tiny_sizes("gru"))
+        set_normalization_from(belief, rollout)
+        assert belief.reward_mean.item() == pytest.approx(seen.mean(), rel=1e-6)
+        assert belief.reward_std.item() == pytest.approx(seen.std(), rel=1e-6)
 
 
 def test_reward_decoder_reads_the_next_state_only_when_asked():

@@ -49,10 +49,12 @@ def test_run_writes_what_it_promises(small_collection, tmp_path):
     assert config["belief"] == "craft" and config["model_config"]["d_model"] == 32
     assert config["data"]["window_shares"] == [1.0]
     # the goal recipe's CRAFT: reward tokens with their state, embedded wide; the joint
-    # memory; a 16-dimensional latent
+    # memory; a 16-dimensional latent; rewards on the symlog scale
     assert {k: config["model_config"][k] for k in ("reward_state", "reward_embed_dim",
-                                                   "cross_kv", "latent_dim")} == {
-        "reward_state": True, "reward_embed_dim": 256, "cross_kv": "joint", "latent_dim": 16}
+                                                   "cross_kv", "latent_dim",
+                                                   "reward_scale")} == {
+        "reward_state": True, "reward_embed_dim": 256, "cross_kv": "joint", "latent_dim": 16,
+        "reward_scale": "symlog"}
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     train = [x for x in lines if "loss" in x]
     assert [x["step"] for x in train] == [2, 4, 6]
@@ -252,14 +254,14 @@ def test_the_goal_recipe_builds_its_architecture_per_model_type(tmp_path):
         return model_overrides(PretrainConfig(datasets=["d"], out=tmp_path, **kw))
 
     craft = {"reward_state": True, "reward_embed_dim": 256, "cross_kv": "joint",
-             "latent_dim": 16}
+             "latent_dim": 16, "reward_scale": "symlog"}
     assert craft.items() <= overrides().items()
-    # the GRU's and VariBAD's latents are as wide; their reward embeddings (a field of the
-    # same name) their own
+    # the GRU's and VariBAD's latents are as wide and their rewards on the same scale; their
+    # reward embeddings (a field of the same name) their own
     for belief in ("gru", "varibad"):
         theirs = overrides(belief=belief)
-        assert theirs["latent_dim"] == 16 and not {"reward_state", "reward_embed_dim",
-                                                   "cross_kv"} & set(theirs)
+        assert theirs["latent_dim"] == 16 and theirs["reward_scale"] == "symlog"
+        assert not {"reward_state", "reward_embed_dim", "cross_kv"} & set(theirs)
     # the paper's ELBO keeps the paper's models; craft-sd, whose architecture was not
     # measured, its own
     for kw in ({"recipe": "paper"}, {"recipe": "paper", "belief": "gru"},

@@ -204,14 +204,15 @@ def test_a_held_out_variations_goal_stays_out_of_training(relabelled, tmp_path):
             assert data.relabel_groups[c, view - 1] != val_group
     # 2 training contexts x (own + 2 relabels), less the 2 views carrying the held-out goal
     assert len(views) == 4
-    # the statistics are the training contexts' own rewards'
-    frames = data.frame_indices(prepared.train)
-    assert prepared.norm.reward_mean == pytest.approx(float(data.next_rewards[frames].mean()))
-    # ... on the scale the model reads them on
-    config.model = {"reward_scale": "symlog"}
-    squashed = np.log1p(data.next_rewards[frames].astype(np.float64))  # rewards >= 0
-    assert prepare_data(config).norm.reward_mean == pytest.approx(float(squashed.mean()))
-    assert prepare_data(config).norm.reward_std == pytest.approx(float(squashed.std()))
+    # the statistics are the training contexts' own rewards', on the scale the model reads
+    # them on: the goal recipe's symlog, or the paper's linear one
+    rewards = data.next_rewards[data.frame_indices(prepared.train)].astype(np.float64)
+    squashed = np.log1p(rewards)  # rewards >= 0
+    assert prepared.norm.reward_mean == pytest.approx(float(squashed.mean()))
+    assert prepared.norm.reward_std == pytest.approx(float(squashed.std()))
+    config.model = {"reward_scale": "linear"}
+    assert prepare_data(config).norm.reward_mean == pytest.approx(float(rewards.mean()))
+    assert prepare_data(config).norm.reward_std == pytest.approx(float(rewards.std()))
 
 
 def test_pretrain_relabel_runs_records_and_refuses(relabelled, tmp_path):
