@@ -164,6 +164,12 @@ SETTINGS: dict[str, tuple[str, list[str]]] = {
                                                    "--model", "reward_embed_dim=256"]),
     "varibad": ("varibad", ["--recipe", "paper"]),
     "varibad-recipe": ("varibad", []),
+    # VariBAD with the goal recipe's relabels, goal supervision and latent, on either scale
+    "varibad-recipe-relabel-goal10-latent16": ("varibad", [
+        "--relabel", "--goal-weight", "10", "--model", "latent_dim=16"]),
+    "varibad-recipe-relabel-goal10-latent16-symlog": ("varibad", [
+        "--relabel", "--goal-weight", "10", "--model", "latent_dim=16", "--model",
+        "reward_scale=symlog"]),
 }
 
 
