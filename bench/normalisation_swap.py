@@ -13,7 +13,7 @@ learnt.
     python bench/normalisation_swap.py --train runs/ml1/train-random-k4 \\
       --stats runs/ml1/train-scripted-k4 runs/ml1/train-random-k4 \\
       --out runs/ml1/k4-random-only-mix-stats --steps 1500 --batch-size 8 --seed 0 \\
-      --model latent_dim=5
+      --model latent_dim=5 --model reward_scale=linear
 """
 
 from __future__ import annotations
@@ -42,8 +42,15 @@ def main() -> None:
     parser.add_argument("--model", action="append", default=[], help="KEY=VALUE, as craft's")
     args = parser.parse_args()
 
+    model = parse_overrides(args.model)
+    config = pretraining.PretrainConfig(
+        datasets=args.train, out=args.out, steps=args.steps, batch_size=args.batch_size,
+        seed=args.seed, checkpoint_every=args.steps, model=model, device="cpu",
+        show_progress=False)
     stats_data = load_contexts(args.stats)
-    stats = Normalization.of(stats_data, np.arange(stats_data.num_contexts))
+    # the other collections' rewards on the scale the model reads them on, as its own are
+    stats = Normalization.of(stats_data, np.arange(stats_data.num_contexts),
+                             reward_transform=pretraining.reward_transform(config))
     prepare = pretraining.prepare_data
     own = {}  # the training data's own statistics, for the record
 
@@ -56,11 +63,6 @@ def main() -> None:
         return prepared
 
     pretraining.prepare_data = prepare_with_stats  # _pretrain looks it up at call time
-    model = parse_overrides(args.model)
-    config = pretraining.PretrainConfig(
-        datasets=args.train, out=args.out, steps=args.steps, batch_size=args.batch_size,
-        seed=args.seed, checkpoint_every=args.steps, model=model, device="cpu",
-        show_progress=False)
     run = pretraining.pretrain(config)
     (run / "stats_from.json").write_text(json.dumps({
         "stats": args.stats, "reward_mean": stats.reward_mean, "reward_std": stats.reward_std,

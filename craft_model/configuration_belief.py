@@ -51,7 +51,8 @@ class BeliefConfig:
     # "linear": the model reads (and decodes) r, normalised (the paper); "symlog": it reads and
     # decodes sign(r) log(1 + |r|), normalised by that's statistics (DreamerV3's symlog), so
     # that collections whose rewards sit far apart (a wandering arm's about 1.4, a scripted
-    # arm's near the goal about 10) both reach the model with their differences legible
+    # arm's near the goal about 10) both reach the model with their differences legible; with
+    # reward_targets="raw" it still decodes r itself
     reward_scale: str = "linear"
     beta_reward: float = 10.0
     beta_state: float = 200.0

@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -317,7 +318,7 @@ def model_overrides(config: PretrainConfig) -> dict:
             **config.model}
 
 
-def reward_transform(config: PretrainConfig):
+def reward_transform(config: PretrainConfig) -> Callable[[np.ndarray], np.ndarray]:
     """The rewards' scale the run's model reads them on (its ``reward_scale``), as a function
     of numpy arrays for the normalisation statistics."""
     scale = model_overrides(config).get("reward_scale",
