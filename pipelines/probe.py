@@ -187,7 +187,7 @@ def _read_batch(belief: BeliefModel, data: ContextData, contexts: np.ndarray,
     return out
 
 
-def _last_seen_reward(data: ContextData, frames: np.ndarray,
+def last_seen_reward(data: ContextData, frames: np.ndarray,
                       lag: int) -> tuple[np.ndarray, np.ndarray]:
     """The newest arrival reward output p (at frame f = start + p) has seen, and its frame.
 
@@ -275,7 +275,7 @@ def read_beliefs(belief: BeliefModel, data: ContextData, positions: Sequence[int
                                  np.cumsum(data.states, 0, dtype=np.float64)])
     out["state_running"] = ((cumulative[frame + 1] - cumulative[data.context_starts[:, None]])
                             / (positions[None, :, None] + 1.0))
-    copy, source = _last_seen_reward(data, frame, belief.reward_lag)
+    copy, source = last_seen_reward(data, frame, belief.reward_lag)
     copy = np.where(source >= starts, copy, np.nan)  # never a reward of another context
     out["reward_copy"] = copy
     for key in ("mu", "running", "kl", "state", "state_running", "goal_pred"):
