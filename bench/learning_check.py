@@ -30,7 +30,10 @@ policy can find it only through the rewards. For each task the script
    of ``craft-goal-relabel-agents-frozen``, the agent that acts on the first round's belief),
    and ``craft-goal-relabel-finetune`` and ``craft-goal-relabel-agents-finetune`` (the
    relabelled belief and the first round's, then their online ELBO on the agent's own
-   meta-episodes, 2 updates per PPO update at ``lr=1e-4``: ``ONLINE_ELBO``),
+   meta-episodes, 2 updates per PPO update at ``lr=1e-4``: ``ONLINE_ELBO``), and
+   ``craft-recipe-frozen`` and ``gru-recipe-frozen`` (the goal recipe's models of
+   docs/belief_recipe.md as its section "Rewards on the symlog scale" left them, relabelled
+   and goal-supervised, then frozen: ``RECIPE_FIELDS``),
 4. scores every run with ``craft evaluate --split test``: the ML1 test variations, goals never
    trained on, mean action, one meta-episode of n_H episodes per variation,
 5. prints, and writes to ``OUT/learning_check.md`` (and ``--doc``), per task and system the
@@ -65,6 +68,11 @@ REPO = Path(__file__).resolve().parents[1]
 # OUT/TASK/pretrain-KEY with the goal recipe and these flags, each model with the paper's
 # architecture (CRAFT's reward tokens and memory, the latent's 5 dimensions, linear rewards:
 # `paper_architecture`), as docs/learning_check.md's rows ran
+RECIPE_FIELDS = {
+    "craft": ["--model", "reward_state=true", "--model", "reward_embed_dim=256", "--model",
+              "cross_kv=joint", "--model", "latent_dim=16", "--model", "reward_scale=symlog"],
+    "gru": ["--model", "latent_dim=16", "--model", "reward_scale=symlog"],
+}
 BELIEFS = {
     # the paper's step size, CRAFT's default when docs/learning_check.md's craft rows ran
     "craft": ("craft", ["--lr", "1e-3"]),
@@ -86,6 +94,12 @@ BELIEFS = {
     "craft-goal-relabel-agents": ("craft", ["--goal-weight", "10", "--relabel"]),
     # a second round, as DAgger's: also what the agent acting on the first round's belief plays
     "craft-goal-relabel-agents2": ("craft", ["--goal-weight", "10", "--relabel"]),
+    # the goal recipe's models as docs/belief_recipe.md's section "Rewards on the symlog scale"
+    # left them, every field named so that the rows rerun as they ran: CRAFT's reward tokens
+    # with their state through 256 units and the joint memory, a 16-dimensional latent and
+    # rewards on the symlog scale (the GRU: the latent and the scale)
+    "craft-recipe": ("craft", ["--goal-weight", "10", "--relabel", *RECIPE_FIELDS["craft"]]),
+    "gru-recipe": ("gru", ["--goal-weight", "10", "--relabel", *RECIPE_FIELDS["gru"]]),
 }
 RELABEL = 4  # relabelled reward sequences per meta-episode in the relabelled collections
 # belief key -> the systems whose AGENT_SEED runs each play a collection of their own
@@ -121,7 +135,11 @@ BELIEF_NOTES = {"gru-frozen": "the same recipe", "craft-finetune": "then its onl
                 "craft-goal-relabel-finetune": "pretrained with --goal-weight 10 --relabel, "
                                                "then 2 online ELBO updates per PPO update",
                 "craft-goal-relabel-agents-finetune": "the agents' belief, then 2 online ELBO "
-                                                      "updates per PPO update"}
+                                                      "updates per PPO update",
+                "craft-recipe-frozen": "the goal recipe's CRAFT of docs/belief_recipe.md, "
+                                       "relabelled",
+                "gru-recipe-frozen": "the goal recipe's GRU of docs/belief_recipe.md, "
+                                     "relabelled"}
 # the finetuned goal-recipe beliefs' online ELBO: 2 updates per PPO update at the recipe's step
 # size, not the paper's 10 at 1e-3, which would add about 16 s of one core to each of 208 updates
 ONLINE_ELBO = ["--elbo", "updates=2", "--elbo", "lr=1e-4"]
@@ -156,6 +174,8 @@ SYSTEMS = {
                                      *ONLINE_ELBO], "craft-goal-relabel"),
     "craft-goal-relabel-agents-finetune": (["--belief", "craft", "--belief-mode", "finetune",
                                             *ONLINE_ELBO], "craft-goal-relabel-agents"),
+    "craft-recipe-frozen": (["--belief", "craft", "--belief-mode", "frozen"], "craft-recipe"),
+    "gru-recipe-frozen": (["--belief", "gru", "--belief-mode", "frozen"], "gru-recipe"),
 }
 # the noisy oracles: system -> the std of their goal's error
 ORACLE_NOISE = {s: float(flags[-1]) for s, (flags, _) in SYSTEMS.items()
