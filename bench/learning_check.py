@@ -444,10 +444,14 @@ def main() -> None:
                  for (t, _, _), run in runs.items()
                  if t == task and not (run / "eval-test" / "report.json").exists()],
                 args.jobs, log)
-        plots = out / task / "plots"
-        if not plots.exists():
-            run_all([["plot", *[r for (t, _, _), r in runs.items() if t == task], "--out",
-                      plots, "--variations", 2, "--workers", 1]], 1, log)
+        # drawn again whenever this invocation's runs differ from the ones last drawn (seeds
+        # or systems added to an earlier invocation's folder)
+        plots, task_runs = out / task / "plots", [r for (t, _, _), r in runs.items() if t == task]
+        drawn = plots / "runs.json"
+        if not drawn.exists() or json.loads(drawn.read_text()) != list(map(str, task_runs)):
+            run_all([["plot", *task_runs, "--out", plots, "--variations", 2, "--workers", 1]],
+                    1, log)
+            drawn.write_text(json.dumps(list(map(str, task_runs))))
 
     command = "python bench/learning_check.py " + shlex.join(sys.argv[1:])
     lines = ["# Learning check: does the belief help the agent adapt?", "",
