@@ -64,15 +64,19 @@ from belief_recipe import paper_architecture
 from pipelines.rl import oracle_label
 
 REPO = Path(__file__).resolve().parents[1]
-# belief key -> (model type, extra `craft pretrain` flags); each is pretrained into
-# OUT/TASK/pretrain-KEY with the goal recipe and these flags, each model with the paper's
-# architecture (CRAFT's reward tokens and memory, the latent's 5 dimensions, linear rewards:
-# `paper_architecture`), as docs/learning_check.md's rows ran
+# the goal recipe's model fields (pipelines.pretrain.RECIPE_MODEL) as docs/belief_recipe.md's
+# section "Rewards on the symlog scale" left them, named so that a later recipe leaves the rows
+# that use them as they ran
 RECIPE_FIELDS = {
     "craft": ["--model", "reward_state=true", "--model", "reward_embed_dim=256", "--model",
               "cross_kv=joint", "--model", "latent_dim=16", "--model", "reward_scale=symlog"],
     "gru": ["--model", "latent_dim=16", "--model", "reward_scale=symlog"],
 }
+# belief key -> (model type, extra `craft pretrain` flags); each is pretrained into
+# OUT/TASK/pretrain-KEY with the goal recipe and these flags, each model with the paper's
+# architecture in every field the flags do not name (CRAFT's reward tokens and memory, the
+# latent's 5 dimensions, linear rewards: `paper_architecture`), as docs/learning_check.md's
+# rows ran
 BELIEFS = {
     # the paper's step size, CRAFT's default when docs/learning_check.md's craft rows ran
     "craft": ("craft", ["--lr", "1e-3"]),

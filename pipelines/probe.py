@@ -188,7 +188,7 @@ def _read_batch(belief: BeliefModel, data: ContextData, contexts: np.ndarray,
 
 
 def last_seen_reward(data: ContextData, frames: np.ndarray,
-                      lag: int) -> tuple[np.ndarray, np.ndarray]:
+                     lag: int) -> tuple[np.ndarray, np.ndarray]:
     """The newest arrival reward output p (at frame f = start + p) has seen, and its frame.
 
     Output p has seen the arrival rewards of frames start..f - lag (``reward_lag``); a reset's
