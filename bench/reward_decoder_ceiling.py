@@ -42,8 +42,7 @@ from craft_data.contexts import ContextData, Normalization, load_contexts
 from craft_data.features import RELABEL_COLUMNS
 from craft_data.frames import read_info
 from craft_data.hub import resolve_dataset
-from craft_model import BeliefConfig, scale_rewards, unscale_rewards
-from craft_model.modeling_belief import RewardDecoder
+from craft_model import build_belief, scale_rewards
 from pipelines.probe import last_seen_reward
 from pipelines.probe_fit import r2_score
 
@@ -53,15 +52,17 @@ INPUTS = ("goal", "goal+copy")
 def transitions(data: ContextData, rewards: np.ndarray, goals: np.ndarray
                 ) -> dict[str, np.ndarray]:
     """Every transition j -> j+1 inside an episode with a finite reward: the frame j, its
-    reward ``rewards[j]`` under ``goals[j]`` and the last reward the belief had seen when it
-    was earned (the copy: output j+1's newest arrival reward, never another context's)."""
+    position in its context (output p = j + 1 - start decodes it), its reward ``rewards[j]``
+    under ``goals[j]`` and the last reward the belief had seen when it was earned (the copy:
+    output p's newest arrival reward, never another context's)."""
     view = replace(data, next_rewards=rewards)
     frames = np.flatnonzero(~data.episode_last & np.isfinite(rewards))
-    context_of = np.searchsorted(data.context_starts, frames, side="right") - 1
+    starts = data.context_starts[np.searchsorted(data.context_starts, frames, side="right") - 1]
     copy, source = last_seen_reward(view, frames + 1, lag=1)
-    own = (source >= data.context_starts[context_of]) & np.isfinite(copy)
-    frames, copy = frames[own], copy[own]
-    return {"frame": frames, "reward": rewards[frames], "goal": goals[frames], "copy": copy}
+    own = (source >= starts) & np.isfinite(copy)
+    frames, starts, copy = frames[own], starts[own], copy[own]
+    return {"frame": frames, "position": frames + 1 - starts, "reward": rewards[frames],
+            "goal": goals[frames], "copy": copy}
 
 
 def training_set(data: ContextData) -> dict[str, np.ndarray]:
@@ -74,19 +75,39 @@ def training_set(data: ContextData) -> dict[str, np.ndarray]:
 
 
 class GoalDecoder(torch.nn.Module):
-    """The belief models' reward decoder, reading the (normalised) goal, and the scaled and
-    normalised last reward for ``goal+copy``, where a belief reads b. With ``bounds`` (the
-    training targets' least and greatest) its output is squashed into them by a sigmoid, so
-    that a reward that rests at its maximum can be met without a fit to a constant."""
+    """The reward decoder of a belief model built as the goal recipe decodes (f_r(s_j, s_{j+1},
+    b)), normalising and scaling states and rewards as that model does, with the normalised
+    goal (and, for ``goal+copy``, the last reward on the decoder's scale) where it reads b.
+    With ``bounds`` (the training targets' least and greatest) its output is squashed into
+    them by a sigmoid, so that a reward that rests at its maximum can be met without a fit to
+    a constant."""
 
-    def __init__(self, state_dim: int, inputs: str, reward_scale: str,
-                 bounds: tuple[float, float] | None = None):
+    def __init__(self, state_dim: int, inputs: str, reward_scale: str, norm: Normalization):
         super().__init__()
-        width = 3 + (inputs == "goal+copy")
-        self.config = BeliefConfig(state_dim=state_dim, latent_dim=width,
-                                   reward_decoder_next_state=True, reward_scale=reward_scale)
-        self.decoder = RewardDecoder(self.config)
-        self.bounds = bounds
+        # only its reward decoder and its normalisation are used: every belief model's are these
+        self.model = build_belief(
+            "gru", state_dim=state_dim, latent_dim=3 + (inputs == "goal+copy"),
+            reward_scale=reward_scale, reward_decoder_next_state=True,
+            state_mean=norm.state_mean, state_std=norm.state_std,
+            reward_mean=norm.reward_mean, reward_std=norm.reward_std)
+        self.decoder = self.model.reward_decoder
+        self.goal_mean, self.goal_std = norm.goal_mean, norm.goal_std
+        self.inputs = inputs
+        self.bounds: tuple[float, float] | None = None
+
+    def features(self, data: ContextData, rows: dict[str, np.ndarray]
+                 ) -> tuple[torch.Tensor, ...]:
+        """The decoder's inputs (s_j, s_{j+1}, task) of ``rows``, normalised, and its target."""
+        def tensor(a: np.ndarray) -> torch.Tensor:
+            return torch.as_tensor(np.asarray(a, np.float32))
+
+        with torch.no_grad():
+            states = self.model._norm_states(tensor(data.states))
+            task = [tensor((rows["goal"] - self.goal_mean) / self.goal_std)]
+            if self.inputs == "goal+copy":
+                task.append(self.model._norm_rewards(tensor(rows["copy"]))[:, None])
+            return (states[rows["frame"]], states[rows["frame"] + 1], torch.cat(task, 1),
+                    self.model.reward_target(tensor(rows["reward"])))
 
     def forward(self, state: torch.Tensor, next_state: torch.Tensor,
                 task: torch.Tensor) -> torch.Tensor:
@@ -97,28 +118,12 @@ class GoalDecoder(torch.nn.Module):
         return low + (high - low) * torch.sigmoid(out)
 
 
-def features(data: ContextData, norm: Normalization, rows: dict[str, np.ndarray], inputs: str,
-             scale: str) -> tuple[torch.Tensor, ...]:
-    """Normalised decoder inputs (s_j, s_{j+1}, task) of ``rows``, and the normalised target."""
-    def reward_units(r: np.ndarray) -> np.ndarray:
-        scaled = scale_rewards(torch.as_tensor(r, dtype=torch.float64), scale).numpy()
-        return (scaled - norm.reward_mean) / norm.reward_std
-
-    states = (data.states - norm.state_mean) / norm.state_std
-    task = [(rows["goal"] - norm.goal_mean) / norm.goal_std]
-    if inputs == "goal+copy":
-        task.append(reward_units(rows["copy"])[:, None])
-    as_tensor = lambda a: torch.as_tensor(np.asarray(a, np.float32))  # noqa: E731
-    return (as_tensor(states[rows["frame"]]), as_tensor(states[rows["frame"] + 1]),
-            as_tensor(np.concatenate(task, 1)), as_tensor(reward_units(rows["reward"])))
-
-
 def fit(decoder: GoalDecoder, inputs: tuple[torch.Tensor, ...], steps: int, batch: int,
         lr: float, seed: int) -> float:
     """Adam on the mean squared error of normalised rewards, as the ELBO's reward term;
     returns the last 100 updates' mean loss."""
     generator = torch.Generator().manual_seed(seed)
-    optimizer = torch.optim.Adam(decoder.parameters(), lr=lr)
+    optimizer = torch.optim.Adam(decoder.decoder.parameters(), lr=lr)
     losses = []
     for _ in range(steps):
         pick = torch.randint(len(inputs[0]), (batch,), generator=generator)
@@ -131,22 +136,18 @@ def fit(decoder: GoalDecoder, inputs: tuple[torch.Tensor, ...], steps: int, batc
     return float(np.mean(losses[-100:]))
 
 
-def probe(decoder: GoalDecoder, data: ContextData, norm: Normalization, inputs: str,
+def probe(decoder: GoalDecoder, data: ContextData,
           positions: list[int]) -> dict[str, dict[int, float | None]]:
     """R^2 and RMSE (reward units) of the decoder and of the copy at each position p: the
     target r_p of the transition p-1 -> p inside an episode, as ``craft probe`` reads it."""
     rows = transitions(data, data.next_rewards, data.goals)
-    position_of = rows["frame"] + 1 - data.context_starts[
-        np.searchsorted(data.context_starts, rows["frame"], side="right") - 1]
     out: dict[str, dict[int, float | None]] = {m: {} for m in (
         "reward_r2", "reward_r2_copy", "reward_rmse", "reward_rmse_copy")}
-    scale = decoder.config.reward_scale
     with torch.no_grad():
-        state, next_state, task, _ = features(data, norm, rows, inputs, scale)
-        normalised = decoder(state, next_state, task).double()
-    pred = unscale_rewards(normalised * norm.reward_std + norm.reward_mean, scale).numpy()
+        state, next_state, task, _ = decoder.features(data, rows)
+        pred = decoder.model.reward_from_target(decoder(state, next_state, task)).double().numpy()
     for p in positions:
-        here = position_of == p
+        here = rows["position"] == p
         if not here.any():  # p = H: a reset, no transition inside an episode
             for values in out.values():
                 values[p] = None
@@ -186,7 +187,6 @@ def main() -> None:
     chosen = args.inputs.split(",")
     if unknown := sorted(set(chosen) - set(INPUTS)):
         parser.error(f"unknown --inputs {unknown}; choose from {', '.join(INPUTS)}")
-    torch.manual_seed(args.seed)
     positions = probe_positions(args.horizon)
     relabelled = all(k in read_info(resolve_dataset(d))["features"]
                      for d in args.train for k in RELABEL_COLUMNS)
@@ -202,19 +202,21 @@ def main() -> None:
                                for k, v in vars(args).items()}, "figures": {}}
     result["config"]["train"] = [str(d) for d in args.train]
     result["config"]["probe"] = [str(d) for d in args.probe]
+    probe_sets = {str(d): load_contexts([d], with_goals=True) for d in args.probe}
     for inputs in chosen:
         tick = time.perf_counter()
-        inputs_and_target = features(train, norm, rows, inputs, args.reward_scale)
-        target = inputs_and_target[-1]
-        bounds = (float(target.min()), float(target.max())) if args.head == "bounded" else None
-        decoder = GoalDecoder(train.state_dim, inputs, args.reward_scale, bounds)
+        torch.manual_seed(args.seed)  # each input's decoder starts alike, whatever ran before
+        decoder = GoalDecoder(train.state_dim, inputs, args.reward_scale, norm)
+        inputs_and_target = decoder.features(train, rows)
+        if args.head == "bounded":
+            target = inputs_and_target[-1]
+            decoder.bounds = (float(target.min()), float(target.max()))
         loss = fit(decoder, inputs_and_target, args.steps, args.batch_size, args.lr, args.seed)
         print(f"\n{inputs}, {args.head} head: {args.steps} updates in "
               f"{time.perf_counter() - tick:.0f} s, final loss {loss:.4g} (normalised)")
-        for dataset in args.probe:
-            data = load_contexts([dataset], with_goals=True)
-            figures = probe(decoder, data, norm, inputs, positions)
-            result["figures"].setdefault(inputs, {})[str(dataset)] = figures
+        for dataset, data in probe_sets.items():
+            figures = probe(decoder, data, positions)
+            result["figures"].setdefault(inputs, {})[dataset] = figures
             shown = [p for p in positions if figures["reward_rmse"][p] is not None]
             print(f"  {dataset}")
             print("    " + "position".ljust(18) + "".join(f"{p:>10d}" for p in shown))
