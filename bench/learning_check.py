@@ -33,7 +33,9 @@ policy can find it only through the rewards. For each task the script
    meta-episodes, 2 updates per PPO update at ``lr=1e-4``: ``ONLINE_ELBO``), and
    ``craft-recipe-frozen`` and ``gru-recipe-frozen`` (the goal recipe's models of
    docs/belief_recipe.md as its section "Rewards on the symlog scale" left them, relabelled
-   and goal-supervised, then frozen: ``RECIPE_FIELDS``),
+   and goal-supervised, then frozen: ``RECIPE_FIELDS``), and ``craft-recipe-agents-frozen``
+   and ``gru-recipe-agents-frozen`` (the same with the meta-episodes that seed 0 of ``none``
+   and of ``gru-recipe-frozen`` play added),
 4. scores every run with ``craft evaluate --split test``: the ML1 test variations, goals never
    trained on, mean action, one meta-episode of n_H episodes per variation,
 5. prints, and writes to ``OUT/learning_check.md`` (and ``--doc``), per task and system the
@@ -104,6 +106,10 @@ BELIEFS = {
     # rewards on the symlog scale (the GRU: the latent and the scale)
     "craft-recipe": ("craft", ["--goal-weight", "10", "--relabel", *RECIPE_FIELDS["craft"]]),
     "gru-recipe": ("gru", ["--goal-weight", "10", "--relabel", *RECIPE_FIELDS["gru"]]),
+    # the same, with the meta-episodes of trained agents added (AGENT_DATA), both models alike
+    "craft-recipe-agents": ("craft", ["--goal-weight", "10", "--relabel",
+                                      *RECIPE_FIELDS["craft"]]),
+    "gru-recipe-agents": ("gru", ["--goal-weight", "10", "--relabel", *RECIPE_FIELDS["gru"]]),
 }
 RELABEL = 4  # relabelled reward sequences per meta-episode in the relabelled collections
 # belief key -> the systems whose AGENT_SEED runs each play a collection of their own
@@ -112,7 +118,9 @@ RELABEL = 4  # relabelled reward sequences per meta-episode in the relabelled co
 AGENT_DATA = {"gru-goal-relabel-agents": ["none", "gru-goal-relabel-frozen"],
               "craft-goal-relabel-agents": ["none", "gru-goal-relabel-frozen"],
               "craft-goal-relabel-agents2": ["none", "gru-goal-relabel-frozen",
-                                             "craft-goal-relabel-agents-frozen"]}
+                                             "craft-goal-relabel-agents-frozen"],
+              "craft-recipe-agents": ["none", "gru-recipe-frozen"],
+              "gru-recipe-agents": ["none", "gru-recipe-frozen"]}
 AGENT_SEED = 0
 # the belief step's cache of every training run and evaluation, pinned so that the tables
 # compare runs from hosts where `auto` would choose differently (and the runs from before
@@ -143,7 +151,11 @@ BELIEF_NOTES = {"gru-frozen": "the same recipe", "craft-finetune": "then its onl
                 "craft-recipe-frozen": "the goal recipe's CRAFT of docs/belief_recipe.md, "
                                        "relabelled",
                 "gru-recipe-frozen": "the goal recipe's GRU of docs/belief_recipe.md, "
-                                     "relabelled"}
+                                     "relabelled",
+                "craft-recipe-agents-frozen": "the goal recipe's CRAFT, agents' meta-episodes "
+                                              "added",
+                "gru-recipe-agents-frozen": "the goal recipe's GRU, agents' meta-episodes "
+                                            "added"}
 # the finetuned goal-recipe beliefs' online ELBO: 2 updates per PPO update at the recipe's step
 # size, not the paper's 10 at 1e-3, which would add about 16 s of one core to each of 208 updates
 ONLINE_ELBO = ["--elbo", "updates=2", "--elbo", "lr=1e-4"]
@@ -180,6 +192,10 @@ SYSTEMS = {
                                             *ONLINE_ELBO], "craft-goal-relabel-agents"),
     "craft-recipe-frozen": (["--belief", "craft", "--belief-mode", "frozen"], "craft-recipe"),
     "gru-recipe-frozen": (["--belief", "gru", "--belief-mode", "frozen"], "gru-recipe"),
+    "craft-recipe-agents-frozen": (["--belief", "craft", "--belief-mode", "frozen"],
+                                   "craft-recipe-agents"),
+    "gru-recipe-agents-frozen": (["--belief", "gru", "--belief-mode", "frozen"],
+                                 "gru-recipe-agents"),
 }
 # the noisy oracles: system -> the std of their goal's error
 ORACLE_NOISE = {s: float(flags[-1]) for s, (flags, _) in SYSTEMS.items()
