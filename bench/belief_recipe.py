@@ -151,6 +151,10 @@ SETTINGS: dict[str, tuple[str, list[str]]] = {
     # arm's rewards (about 1.4) and a scripted arm's (about 8.5) at once
     "recipe-relabel-goal10-joint-rstate-wide-latent16-symlog": ("craft", [
         *JOINT_RSTATE_WIDE, "--model", "latent_dim=16", "--model", "reward_scale=symlog"]),
+    # ... at 3e-4, the step size that read more of a random arm on the linear scale
+    "recipe-relabel-goal10-joint-rstate-wide-lr3e-4-latent16-symlog": ("craft", [
+        *JOINT_RSTATE_WIDE, "--lr", "3e-4", "--model", "latent_dim=16", "--model",
+        "reward_scale=symlog"]),
     "gru-recipe-relabel-goal10-latent16-symlog": ("gru", [
         "--relabel", "--goal-weight", "10", "--model", "latent_dim=16", "--model",
         "reward_scale=symlog"]),
