@@ -13,6 +13,13 @@ actions, or ``scripted``/``random``) plays one meta-episode of every variation o
 those meta-episodes with ``craft probe``'s figures (cross-validated over variations): the goal
 R^2 of mu_p and of [s_p, mu_p], the state alone, and for a goal-supervised belief its own
 decoded goal's R^2 and RMS error per coordinate (metres). One row per agent and figure.
+
+A second table says how mu moves along those meta-episodes, which a probe at fixed positions
+cannot see: ``mu_step``, the RMS change of mu from one step to the next inside an episode, in
+units of each dimension's std over all contexts and positions (as the policy's running
+normaliser scales its input), in episode 1 and over all episodes; and ``lag10 / lag1``, the
+mean squared change over 10 steps of episode 1 against that over 1: about 1 where the steps
+are noise about a level, 10 for a random walk, 100 for a steady drift.
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ import argparse
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from craft_data.benchmarks import load_benchmark
@@ -28,7 +36,7 @@ from craft_data.contexts import ContextData
 from craft_data.vector_env import Assignment
 from craft_model import load_belief
 from pipelines.cluster import make_vector_env
-from pipelines.probe import probe_beliefs
+from pipelines.probe import probe_beliefs, read_beliefs
 from pipelines.rl.belief_updates import MetaEpisodeBuffer
 from pipelines.rl.checkpoints import load_policy
 from pipelines.rl.rollout import PolicyActor, RandomActor, ScriptedActor, play
@@ -67,6 +75,23 @@ def meta_episodes(agent: str, args) -> ContextData:
     return played.data
 
 
+def mu_steps(belief, data: ContextData, episode_len: int) -> dict[str, float]:
+    """How far mu moves per step (``mu_step``, normalised) and how much of it is noise about a
+    level (``lag10 / lag1``); the steps across a reset are left out."""
+    length = int(data.context_lengths.min())
+    mu = read_beliefs(belief, data, range(length)).mu  # (C, P, L)
+    flat = mu.reshape(-1, mu.shape[-1])
+    z = (mu - flat.mean(0)) / np.maximum(flat.std(0), 1e-8)
+    step = np.diff(z, axis=1) ** 2  # (C, P - 1, L): step p -> p + 1
+    inside = (np.arange(1, length) % episode_len) != 0
+    first = z[:, :episode_len]
+    lag1 = (np.diff(first, axis=1) ** 2).mean()
+    lag10 = ((first[:, 10:] - first[:, :-10]) ** 2).mean()
+    return {"mu_step_episode1": float(np.sqrt(step[:, :episode_len - 1].mean())),
+            "mu_step": float(np.sqrt(step[:, inside].mean())),
+            "lag10_over_lag1": float(lag10 / lag1)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("belief", type=Path, help="a pretrain run (or checkpoint) to probe")
@@ -84,13 +109,14 @@ def main() -> None:
     torch.set_num_threads(1)
     positions = [int(p) for p in args.positions.split(",")]
     belief = load_belief(args.belief)
-    rows = []
+    rows, steps = [], []
     for agent in args.agents:
         tick = time.perf_counter()
         data = meta_episodes(agent, args)
         result = probe_beliefs(belief, data, positions)
         rows += [(agent, figure, result[figure]) for figure in FIGURES
                  if any(v is not None for v in result[figure].values())]
+        steps.append((agent, mu_steps(belief, data, args.max_steps)))
         print(f"{agent}: {data.num_contexts} meta-episodes played and probed in "
               f"{time.perf_counter() - tick:.0f} s", flush=True)
     print(f"\nbelief {args.belief} on {args.benchmark} {args.split} ({args.variations} "
@@ -101,6 +127,11 @@ def main() -> None:
         cells = " | ".join("-" if values.get(p) is None else f"{values[p]:.3f}"
                            for p in positions)
         print(f"| {Path(agent).name} | {figure} | {cells} |")
+    print("\n| agent | mu_step, episode 1 | mu_step, all episodes | lag10 / lag1, episode 1 |")
+    print("|---|---|---|---|")
+    for agent, moves in steps:
+        print(f"| {Path(agent).name} | {moves['mu_step_episode1']:.3f} | {moves['mu_step']:.3f} "
+              f"| {moves['lag10_over_lag1']:.1f} |")
 
 
 if __name__ == "__main__":
