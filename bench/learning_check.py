@@ -35,7 +35,8 @@ policy can find it only through the rewards. For each task the script
    docs/belief_recipe.md as its section "Rewards on the symlog scale" left them, relabelled
    and goal-supervised, then frozen: ``RECIPE_FIELDS``), and ``craft-recipe-agents-frozen``
    and ``gru-recipe-agents-frozen`` (the same with the meta-episodes that seed 0 of ``none``
-   and of ``gru-recipe-frozen`` play added),
+   and of ``gru-recipe-frozen`` play added), and ``craft-recipe-klprev-frozen`` (the recipe's
+   CRAFT with its KL to the previous posterior instead of N(0, I)),
 4. scores every run with ``craft evaluate --split test``: the ML1 test variations, goals never
    trained on, mean action, one meta-episode of n_H episodes per variation,
 5. prints, and writes to ``OUT/learning_check.md`` (and ``--doc``), per task and system the
@@ -110,6 +111,11 @@ BELIEFS = {
     "craft-recipe-agents": ("craft", ["--goal-weight", "10", "--relabel",
                                       *RECIPE_FIELDS["craft"]]),
     "gru-recipe-agents": ("gru", ["--goal-weight", "10", "--relabel", *RECIPE_FIELDS["gru"]]),
+    # CRAFT's belief moves from step to step several times more than the GRU's
+    # (bench/belief_on_agent.py's mu_step): the KL to the previous posterior, VariBAD's,
+    # charges each step for that move
+    "craft-recipe-klprev": ("craft", ["--goal-weight", "10", "--relabel", *RECIPE_FIELDS["craft"],
+                                      "--model", "kl_to=previous"]),
 }
 RELABEL = 4  # relabelled reward sequences per meta-episode in the relabelled collections
 # belief key -> the systems whose AGENT_SEED runs each play a collection of their own
@@ -155,7 +161,9 @@ BELIEF_NOTES = {"gru-frozen": "the same recipe", "craft-finetune": "then its onl
                 "craft-recipe-agents-frozen": "the goal recipe's CRAFT, agents' meta-episodes "
                                               "added",
                 "gru-recipe-agents-frozen": "the goal recipe's GRU, agents' meta-episodes "
-                                            "added"}
+                                            "added",
+                "craft-recipe-klprev-frozen": "the goal recipe's CRAFT, its KL to the previous "
+                                              "posterior"}
 # the finetuned goal-recipe beliefs' online ELBO: 2 updates per PPO update at the recipe's step
 # size, not the paper's 10 at 1e-3, which would add about 16 s of one core to each of 208 updates
 ONLINE_ELBO = ["--elbo", "updates=2", "--elbo", "lr=1e-4"]
@@ -196,6 +204,8 @@ SYSTEMS = {
                                    "craft-recipe-agents"),
     "gru-recipe-agents-frozen": (["--belief", "gru", "--belief-mode", "frozen"],
                                  "gru-recipe-agents"),
+    "craft-recipe-klprev-frozen": (["--belief", "craft", "--belief-mode", "frozen"],
+                                   "craft-recipe-klprev"),
 }
 # the noisy oracles: system -> the std of their goal's error
 ORACLE_NOISE = {s: float(flags[-1]) for s, (flags, _) in SYSTEMS.items()
