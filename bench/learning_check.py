@@ -167,6 +167,11 @@ BELIEF_NOTES = {"gru-frozen": "the same recipe", "craft-finetune": "then its onl
 # the finetuned goal-recipe beliefs' online ELBO: 2 updates per PPO update at the recipe's step
 # size, not the paper's 10 at 1e-3, which would add about 16 s of one core to each of 208 updates
 ONLINE_ELBO = ["--elbo", "updates=2", "--elbo", "lr=1e-4"]
+def frozen(belief: str) -> tuple[list[str], str]:
+    """A system that starts from ``belief`` (a ``BELIEFS`` key) and keeps it frozen."""
+    return ["--belief", BELIEFS[belief][0], "--belief-mode", "frozen"], belief
+
+
 # system -> (`craft finetune` flags, the belief key it starts from or None)
 SYSTEMS = {
     "none": (["--belief", "none"], None),
@@ -176,36 +181,28 @@ SYSTEMS = {
     "oracle-noise0.02": (["--belief", "oracle", "--oracle-noise", "0.02"], None),
     "oracle-noise0.05": (["--belief", "oracle", "--oracle-noise", "0.05"], None),
     "oracle-noise0.1": (["--belief", "oracle", "--oracle-noise", "0.1"], None),
-    "craft-frozen": (["--belief", "craft", "--belief-mode", "frozen"], "craft"),
+    "craft-frozen": frozen("craft"),
     "craft-finetune": (["--belief", "craft", "--belief-mode", "finetune"], "craft"),
-    "gru-frozen": (["--belief", "gru", "--belief-mode", "frozen"], "gru"),
-    "craft-lr1e-4-frozen": (["--belief", "craft", "--belief-mode", "frozen"], "craft-lr1e-4"),
-    "craft-goal-frozen": (["--belief", "craft", "--belief-mode", "frozen"], "craft-goal"),
-    "gru-goal-frozen": (["--belief", "gru", "--belief-mode", "frozen"], "gru-goal"),
-    "gru-goal-relabel-frozen": (["--belief", "gru", "--belief-mode", "frozen"],
-                                "gru-goal-relabel"),
-    "craft-goal-relabel-frozen": (["--belief", "craft", "--belief-mode", "frozen"],
-                                  "craft-goal-relabel"),
-    "gru-goal-relabel-agents-frozen": (["--belief", "gru", "--belief-mode", "frozen"],
-                                       "gru-goal-relabel-agents"),
-    "craft-goal-relabel-agents-frozen": (["--belief", "craft", "--belief-mode", "frozen"],
-                                         "craft-goal-relabel-agents"),
-    "craft-goal-relabel-agents2-frozen": (["--belief", "craft", "--belief-mode", "frozen"],
-                                          "craft-goal-relabel-agents2"),
+    "gru-frozen": frozen("gru"),
+    "craft-lr1e-4-frozen": frozen("craft-lr1e-4"),
+    "craft-goal-frozen": frozen("craft-goal"),
+    "gru-goal-frozen": frozen("gru-goal"),
+    "gru-goal-relabel-frozen": frozen("gru-goal-relabel"),
+    "craft-goal-relabel-frozen": frozen("craft-goal-relabel"),
+    "gru-goal-relabel-agents-frozen": frozen("gru-goal-relabel-agents"),
+    "craft-goal-relabel-agents-frozen": frozen("craft-goal-relabel-agents"),
+    "craft-goal-relabel-agents2-frozen": frozen("craft-goal-relabel-agents2"),
     # the pretrained belief, then its online ELBO on the agent's own meta-episodes (goal
     # supervised, as pretrained; ONLINE_ELBO)
     "craft-goal-relabel-finetune": (["--belief", "craft", "--belief-mode", "finetune",
                                      *ONLINE_ELBO], "craft-goal-relabel"),
     "craft-goal-relabel-agents-finetune": (["--belief", "craft", "--belief-mode", "finetune",
                                             *ONLINE_ELBO], "craft-goal-relabel-agents"),
-    "craft-recipe-frozen": (["--belief", "craft", "--belief-mode", "frozen"], "craft-recipe"),
-    "gru-recipe-frozen": (["--belief", "gru", "--belief-mode", "frozen"], "gru-recipe"),
-    "craft-recipe-agents-frozen": (["--belief", "craft", "--belief-mode", "frozen"],
-                                   "craft-recipe-agents"),
-    "gru-recipe-agents-frozen": (["--belief", "gru", "--belief-mode", "frozen"],
-                                 "gru-recipe-agents"),
-    "craft-recipe-klprev-frozen": (["--belief", "craft", "--belief-mode", "frozen"],
-                                   "craft-recipe-klprev"),
+    "craft-recipe-frozen": frozen("craft-recipe"),
+    "gru-recipe-frozen": frozen("gru-recipe"),
+    "craft-recipe-agents-frozen": frozen("craft-recipe-agents"),
+    "gru-recipe-agents-frozen": frozen("gru-recipe-agents"),
+    "craft-recipe-klprev-frozen": frozen("craft-recipe-klprev"),
 }
 # the noisy oracles: system -> the std of their goal's error
 ORACLE_NOISE = {s: float(flags[-1]) for s, (flags, _) in SYSTEMS.items()
