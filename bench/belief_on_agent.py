@@ -34,7 +34,7 @@ import torch
 from craft_data.benchmarks import load_benchmark
 from craft_data.contexts import ContextData
 from craft_data.vector_env import Assignment
-from craft_model import load_belief
+from craft_model import BeliefModel, load_belief
 from pipelines.cluster import make_vector_env
 from pipelines.probe import probe_beliefs, read_beliefs
 from pipelines.rl.belief_updates import MetaEpisodeBuffer
@@ -75,7 +75,7 @@ def meta_episodes(agent: str, args) -> ContextData:
     return played.data
 
 
-def mu_steps(belief, data: ContextData, episode_len: int) -> dict[str, float]:
+def mu_steps(belief: BeliefModel, data: ContextData, episode_len: int) -> dict[str, float]:
     """How far mu moves per step (``mu_step``, normalised) and how much of it is noise about a
     level (``lag10 / lag1``); the steps across a reset are left out."""
     length = int(data.context_lengths.min())

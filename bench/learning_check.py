@@ -167,6 +167,8 @@ BELIEF_NOTES = {"gru-frozen": "the same recipe", "craft-finetune": "then its onl
 # the finetuned goal-recipe beliefs' online ELBO: 2 updates per PPO update at the recipe's step
 # size, not the paper's 10 at 1e-3, which would add about 16 s of one core to each of 208 updates
 ONLINE_ELBO = ["--elbo", "updates=2", "--elbo", "lr=1e-4"]
+
+
 def frozen(belief: str) -> tuple[list[str], str]:
     """A system that starts from ``belief`` (a ``BELIEFS`` key) and keeps it frozen."""
     return ["--belief", BELIEFS[belief][0], "--belief-mode", "frozen"], belief
