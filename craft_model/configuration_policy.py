@@ -26,6 +26,11 @@ class PolicyConfig:
     # which says how precise a belief must be to be worth something (0: the exact goal)
     goal_noise: float = 0.0
     normalize_belief: bool = False  # the belief input through a running normaliser, as the state
+    # the belief input as an exponential moving average of (mu, sigma) over a meta-episode's
+    # steps, b_t = a b_{t-1} + (1 - a) (mu_t, sigma_t), restarted with each meta-episode: a
+    # belief whose mean jitters from step to step reaches the policy steadier, about 1 / (1 - a)
+    # steps late (0: the belief as it is; the actor that steps the belief applies it)
+    belief_smoothing: float = 0.0
     std_range: tuple[float, float] | None = None  # the action std clamped to [low, high]
 
     def __post_init__(self) -> None:
@@ -45,6 +50,12 @@ class PolicyConfig:
         if self.goal_noise and self.belief_input != "goal":
             raise ValueError("goal_noise is the noise on an oracle's goal: it needs "
                              f"belief_input 'goal', got {self.belief_input!r}")
+        if not 0 <= self.belief_smoothing < 1:
+            raise ValueError(f"belief_smoothing must be in [0, 1), got {self.belief_smoothing!r}")
+        if self.belief_smoothing and (self.belief_input != "belief" or not self.belief_dim):
+            raise ValueError("belief_smoothing averages a belief's (mu, sigma) over the steps: "
+                             "it needs a belief input (an oracle's goal is constant over a "
+                             "meta-episode)")
         if self.std_range is not None:
             self.std_range = tuple(self.std_range)
             low, high = self.std_range

@@ -15,6 +15,7 @@ from safetensors.torch import load_file
 from craft_data.benchmarks import load_benchmark
 from craft_data.vector_env import MetaVectorEnv
 from craft_model import build_belief, load_belief, save_belief
+from pipelines.rl.checkpoints import load_policy
 from pipelines.rl.finetune import (
     FinetuneConfig,
     build_agent,
@@ -65,6 +66,34 @@ def test_belief_context_spans_the_meta_episode_and_is_cleared_after(reach_tasks,
         # ... and a fresh one for the next meta-episode: the prior at its first state
         assert torch.all(stepped[:, 0, :5] == 0) and torch.all(stepped[:, 0, 5:] == 1)
     assert not np.allclose(first.beliefs[1:], 0)
+
+
+@pytest.mark.parametrize("step_groups", [1, 2])
+def test_a_smoothed_belief_reaches_the_agent_as_its_meta_episodes_moving_average(
+        reach_tasks, step_groups):
+    belief = tiny_belief()
+    a = 0.6
+    agent = build_agent(belief, PPOConfig(belief_smoothing=a))
+    assert agent.config.belief_smoothing == a
+    with MetaVectorEnv(reach_tasks, num_envs=3, workers=2, episodes_per_meta=2,
+                       max_steps=8) as venv:
+        actor = PolicyActor(agent, belief, CPU, sample=True)
+        rollouts = [play(venv, actor, step_groups=step_groups) for _ in range(2)]
+    T = 16
+    resets = torch.zeros(3, T, dtype=torch.bool)
+    resets[:, ::8] = True
+    for rollout in rollouts:
+        states = torch.from_numpy(rollout.states).transpose(0, 1)  # (N, T, S)
+        rewards = torch.from_numpy(rollout.rewards).transpose(0, 1)
+        arrival = torch.nn.functional.pad(rewards[:, :-1], (1, 0)).masked_fill(resets, 0.0)
+        with torch.no_grad():
+            raw = torch.cat(belief.infer(states, arrival, resets), -1)  # (N, T, 2L)
+        average = [raw[:, 0]]  # restarted by each meta-episode, carried across its resets
+        for t in range(1, T):
+            average.append(a * average[-1] + (1 - a) * raw[:, t])
+        stepped = torch.from_numpy(rollout.beliefs).transpose(0, 1)
+        torch.testing.assert_close(stepped, torch.stack(average, 1), atol=1e-5, rtol=1e-5)
+        assert not torch.allclose(stepped[:, 1:], raw[:, 1:], atol=1e-3)
 
 
 def test_groups_stepped_apart_roll_out_what_lockstep_does(reach_tasks):
@@ -139,6 +168,21 @@ def test_frozen_belief_stays_bit_identical(tmp_path):
                             frames=96, resume=True, **TINY))
     assert [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()] == lines
     assert collection_status(run / "experience").complete
+
+
+def test_a_run_keeps_its_belief_smoothing_for_evaluation_and_resume(tmp_path):
+    init = save_belief(tiny_belief(), tmp_path / "pretrained")
+    settings = dict(belief="craft", belief_init=str(init), belief_mode="frozen", frames=48,
+                    experience=False, **TINY)
+    run = finetune(FinetuneConfig(out=tmp_path / "run", ppo={"belief_smoothing": 0.8},
+                                  **settings))
+    config = json.loads((run / "config.json").read_text())
+    assert config["ppo"]["belief_smoothing"] == 0.8
+    assert config["policy_config"]["belief_smoothing"] == 0.8
+    agent, belief = load_policy(run, CPU)  # what craft evaluate plays
+    assert PolicyActor(agent, belief, CPU).smoothing == 0.8
+    with pytest.raises(ValueError, match="other settings: ppo"):
+        finetune(FinetuneConfig(out=run, resume=True, **{**settings, "frames": 96}))
 
 
 def test_auto_kv_dtype_is_timed_at_the_start_and_kept_on_resume(tmp_path):
@@ -249,7 +293,7 @@ def test_config_file_and_flags(tmp_path):
 
 
 @pytest.mark.parametrize("case", ["wrong_model", "wrong_obs", "no_init", "few_frames",
-                                  "scratch_with_init"])
+                                  "scratch_with_init", "smoothing_no_belief", "smoothing_of_1"])
 def test_bad_input_fails_before_any_environment(tmp_path, case):
     good = save_belief(tiny_belief("gru"), tmp_path / "gru")
     small = save_belief(tiny_belief("craft", state_dim=10), tmp_path / "small")
@@ -259,10 +303,13 @@ def test_bad_input_fails_before_any_environment(tmp_path, case):
         "no_init": ["--belief", "craft", "--belief-mode", "finetune"],
         "few_frames": ["--belief", "none", "--frames", "100"],
         "scratch_with_init": ["--belief", "gru", "--belief-init", good],
+        "smoothing_no_belief": ["--belief", "none", "--ppo", "belief_smoothing=0.5"],
+        "smoothing_of_1": ["--belief", "gru", "--ppo", "belief_smoothing=1"],
     }[case]
     expected = {"wrong_model": "'gru' belief model, expected 'craft'", "wrong_obs": "10-d",
                 "no_init": "needs pretrained weights", "few_frames": "less than one update",
-                "scratch_with_init": "random weights"}[case]
+                "scratch_with_init": "random weights", "smoothing_no_belief": "has none",
+                "smoothing_of_1": "belief_smoothing must be in [0, 1)"}[case]
     start = time.perf_counter()
     result = invoke_craft("finetune", "--out", tmp_path / "run", *args, "--quiet")
     assert result.exit_code == 2

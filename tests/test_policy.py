@@ -98,3 +98,15 @@ def test_no_policy_gradient_reaches_the_belief():
     (logp.sum() + value.sum() + entropy.sum()).backward()
     assert all(p.grad is None for p in belief_model.parameters())
     assert policy.log_std.grad is not None
+
+
+@pytest.mark.parametrize("fields, message", [
+    ({"belief_dim": 5, "belief_smoothing": 1.0}, r"in \[0, 1\)"),
+    ({"belief_dim": 5, "belief_smoothing": -0.1}, r"in \[0, 1\)"),
+    ({"belief_dim": 0, "belief_smoothing": 0.5}, "needs a belief input"),
+    ({"belief_dim": 3, "belief_input": "goal", "belief_smoothing": 0.5}, "an oracle's goal")])
+def test_belief_smoothing_is_refused_where_it_means_nothing(fields, message):
+    with pytest.raises(ValueError, match=message):
+        PolicyConfig(state_dim=39, action_dim=4, **fields)
+    assert PolicyConfig(state_dim=39, action_dim=4, belief_dim=5,
+                        belief_smoothing=0.9).belief_smoothing == 0.9

@@ -144,6 +144,9 @@ class FinetuneConfig:
                              f"--belief {ORACLE}, got --belief {self.belief}")
         if self.model and (not self.has_belief_model or self.belief_init):
             raise ValueError("--model overrides apply to a belief built from scratch only")
+        if self.ppo.belief_smoothing and not self.has_belief_model:
+            raise ValueError(f"--ppo belief_smoothing averages a belief's (mu, sigma) over the "
+                             f"steps: --belief {self.belief} has none")
         validate_benchmark(self.benchmark, "train")
         check_backend(self.backend, self.ray_address)
         check_at_least(self, ("num_envs", "episodes_per_meta", "max_steps", "checkpoint_every",
@@ -196,8 +199,10 @@ class FinetuneConfig:
 RESUME_IDENTITY = ("belief", "belief_init", "belief_mode", "benchmark", "variations",
                    "benchmark_seed", "num_envs", "episodes_per_meta", "max_steps", "seed",
                    "normalize_rewards", "ppo", "elbo", "model", "experience", "oracle_noise")
-# what runs from before the PPO presets (and the noisy oracle) trained with
-RESUME_BEFORE = {"ppo": {"preset": "craft", **PPO_PRESETS["craft"]}, "oracle_noise": 0.0}
+# what runs from before the PPO presets (and the noisy oracle, and the smoothed belief) trained
+# with
+RESUME_BEFORE = {"ppo": {"preset": "craft", **PPO_PRESETS["craft"], "belief_smoothing": 0.0},
+                 "oracle_noise": 0.0}
 
 
 def config_from(options: Mapping, file: str | os.PathLike | None = None) -> FinetuneConfig:
@@ -245,6 +250,7 @@ def build_agent(belief: BeliefModel | None, ppo: PPOConfig | None = None, oracle
         extra = {"belief_dim": 0 if belief is None else belief.config.latent_dim}
     return ActorCritic(PolicyConfig(state_dim=STATE_DIM, action_dim=ACTION_DIM,
                                     normalize_belief=ppo.normalize_belief,
+                                    belief_smoothing=ppo.belief_smoothing,
                                     std_range=ppo.std_range or None, **extra))
 
 

@@ -52,6 +52,9 @@ class PPOConfig:
     adam_eps: float | None = None
     std_range: tuple[float, ...] | None = None  # the action std clamped to (low, high); ()
     normalize_belief: bool | None = None  # the belief input through a running normaliser
+    # the belief input as a moving average over a meta-episode's steps, b_t = a b_{t-1} +
+    # (1 - a) (mu_t, sigma_t) (PolicyConfig.belief_smoothing; 0: the belief as it is)
+    belief_smoothing: float = 0.0
     value_coef: float = 0.5
     max_grad_norm: float = 0.5
     normalize_advantages: bool = True
@@ -75,6 +78,9 @@ class PPOConfig:
                      "adam_eps"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PPO {name} must be positive, got {getattr(self, name)}")
+        if not 0 <= self.belief_smoothing < 1:
+            raise ValueError(f"PPO belief_smoothing must be in [0, 1), got "
+                             f"{self.belief_smoothing}")
         for name in ("gamma", "gae_lambda"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"PPO {name} must be in [0, 1], got {getattr(self, name)}")

@@ -184,7 +184,9 @@ class PolicyActor:
     mean action; either way with their log-probs, values and the truncation's bootstrap value
     (they cost next to nothing beside the step). An oracle's agent (``belief_input`` "goal")
     reads the hidden goal where the belief would go, and needs the goals ``play`` passes; with
-    the policy's ``goal_noise`` it reads the goal plus an error drawn once per meta-episode."""
+    the policy's ``goal_noise`` it reads the goal plus an error drawn once per meta-episode.
+    With the policy's ``belief_smoothing`` a, the agent reads the moving average
+    b_t = a b_{t-1} + (1 - a) (mu_t, sigma_t) of its meta-episode's beliefs, b_0 the first."""
 
     def __init__(self, agent: ActorCritic, belief: BeliefModel | None, device: torch.device,
                  kv_dtype: torch.dtype | None = None, sample: bool = False) -> None:
@@ -194,6 +196,7 @@ class PolicyActor:
         if self.oracle and belief is not None:
             raise ValueError("an oracle's agent reads the goal, not a belief: pass no belief")
         self.goal_noise = agent.config.goal_noise
+        self.smoothing = agent.config.belief_smoothing
         self.seed_goal_noise(0)
 
     def seed_goal_noise(self, *key: int) -> None:
@@ -206,6 +209,7 @@ class PolicyActor:
     def begin(self, n: int, seeds: list[int] | None) -> None:
         if self.belief is not None:  # a new context per meta-episode
             self.tracker = BeliefTracker(self.belief, n, self.device, self.kv_dtype)
+            self.smoothed: torch.Tensor | None = None
         self.policy = self.agent.rollout_policy()  # the agent as it is now
         if self.goal_noise:  # one error per meta-episode, as a belief's would persist
             if seeds is None:
@@ -223,7 +227,14 @@ class PolicyActor:
             if self.goal_noise:
                 seen = seen + self.goal_error
             return torch.from_numpy(seen).to(self.device)
-        return None if self.belief is None else self.tracker.step(s)
+        if self.belief is None:
+            return None
+        b = self.tracker.step(s)
+        if self.smoothing:
+            a = self.smoothing
+            self.smoothed = b if self.smoothed is None else a * self.smoothed + (1 - a) * b
+            b = self.smoothed
+        return b
 
     def act(self, states: np.ndarray, goals: np.ndarray | None) -> Decision:
         s = torch.from_numpy(np.ascontiguousarray(states, np.float32)).to(self.device)
