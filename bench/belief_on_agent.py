@@ -20,6 +20,12 @@ units of each dimension's std over all contexts and positions (as the policy's r
 normaliser scales its input), in episode 1 and over all episodes; and ``lag10 / lag1``, the
 mean squared change over 10 steps of episode 1 against that over 1: about 1 where the steps
 are noise about a level, 10 for a random walk, 100 for a steady drift.
+
+With ``--smoothing A[,B...]`` a third table gives the same for the moving average that
+``craft finetune --ppo belief_smoothing=A`` feeds the policy (b_p = A b_{p-1} + (1 - A) mu_p
+over the meta-episode, b_0 = mu_0), beside A = 0 (mu itself): ``mu_step`` in episode 1 and the
+goal R^2 of [s_p, b_p] at the positions, the probe's ridge over the same folds. It says how much
+steadier the policy's input gets and what that costs in what it knows of the goal.
 """
 
 from __future__ import annotations
@@ -36,7 +42,8 @@ from craft_data.contexts import ContextData
 from craft_data.vector_env import Assignment
 from craft_model import BeliefModel, load_belief
 from pipelines.cluster import make_vector_env
-from pipelines.probe import probe_beliefs, read_beliefs
+from pipelines.probe import DEFAULT_FOLDS, probe_beliefs, read_beliefs
+from pipelines.probe_fit import cross_val_r2, grouped_folds
 from pipelines.rl.belief_updates import MetaEpisodeBuffer
 from pipelines.rl.checkpoints import load_policy
 from pipelines.rl.rollout import PolicyActor, RandomActor, ScriptedActor, play
@@ -75,11 +82,15 @@ def meta_episodes(agent: str, args) -> ContextData:
     return played.data
 
 
-def mu_steps(belief: BeliefModel, data: ContextData, episode_len: int) -> dict[str, float]:
-    """How far mu moves per step (``mu_step``, normalised) and how much of it is noise about a
-    level (``lag10 / lag1``); the steps across a reset are left out."""
-    length = int(data.context_lengths.min())
-    mu = read_beliefs(belief, data, range(length)).mu  # (C, P, L)
+def every_mu(belief: BeliefModel, data: ContextData) -> np.ndarray:
+    """(C, P, L) mu at every position the shortest context reaches."""
+    return read_beliefs(belief, data, range(int(data.context_lengths.min()))).mu
+
+
+def mu_steps(mu: np.ndarray, episode_len: int) -> dict[str, float]:
+    """How far ``mu`` (C, P, L) moves per step (``mu_step``, normalised) and how much of it is
+    noise about a level (``lag10 / lag1``); the steps across a reset are left out."""
+    length = mu.shape[1]
     flat = mu.reshape(-1, mu.shape[-1])
     z = (mu - flat.mean(0)) / np.maximum(flat.std(0), 1e-8)
     step = np.diff(z, axis=1) ** 2  # (C, P - 1, L): step p -> p + 1
@@ -90,6 +101,33 @@ def mu_steps(belief: BeliefModel, data: ContextData, episode_len: int) -> dict[s
     return {"mu_step_episode1": float(np.sqrt(step[:, :episode_len - 1].mean())),
             "mu_step": float(np.sqrt(step[:, inside].mean())),
             "lag10_over_lag1": float(lag10 / lag1)}
+
+
+def moving_average(mu: np.ndarray, a: float) -> np.ndarray:
+    """b_p = a b_{p-1} + (1 - a) mu_p along axis 1, b_0 = mu_0: what the policy reads with
+    ``belief_smoothing`` a (pipelines.rl.rollout.PolicyActor), here of mu alone."""
+    out = mu.copy()
+    for p in range(1, mu.shape[1]):
+        out[:, p] = a * out[:, p - 1] + (1 - a) * mu[:, p]
+    return out
+
+
+def smoothing_rows(mu: np.ndarray, data: ContextData, positions: list[int], episode_len: int,
+                   smoothings: list[float]) -> list[tuple[float, float, dict[int, float | None]]]:
+    """(a, mu_step in episode 1, goal R^2 of [s_p, b_p] by position) for a = 0 and each of
+    ``smoothings``, over the probe's folds (whole variations held out)."""
+    labels = np.unique(np.asarray(data.context_tasks), return_inverse=True)[1]
+    fold = grouped_folds(data.context_groups, labels, DEFAULT_FOLDS, 0)
+    kept = [p for p in positions if p < mu.shape[1]]
+    frames = data.context_starts[:, None] + np.asarray(kept)[None, :]  # (C, P)
+    rows = []
+    for a in [0.0, *smoothings]:
+        smoothed = moving_average(mu, a)
+        r2 = {p: cross_val_r2(np.concatenate([data.states[frames[:, i]], smoothed[:, p]], 1),
+                              data.goals[frames[:, i]].astype(np.float64), fold)
+              for i, p in enumerate(kept)}
+        rows.append((a, mu_steps(smoothed, episode_len)["mu_step_episode1"], r2))
+    return rows
 
 
 def main() -> None:
@@ -105,18 +143,27 @@ def main() -> None:
     parser.add_argument("--num-envs", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0, help="of the resets, as craft evaluate")
     parser.add_argument("--positions", default="2,100,199,200,300,400,599")
+    parser.add_argument("--smoothing", default="",
+                        help="comma-separated moving-average coefficients in [0, 1) to compare")
     args = parser.parse_args()
     torch.set_num_threads(1)
     positions = [int(p) for p in args.positions.split(",")]
+    smoothings = [float(a) for a in args.smoothing.split(",") if a]
+    if not all(0 < a < 1 for a in smoothings):
+        parser.error(f"--smoothing coefficients must be in (0, 1), got {args.smoothing}")
     belief = load_belief(args.belief)
-    rows, steps = [], []
+    rows, steps, smoothed = [], [], []
     for agent in args.agents:
         tick = time.perf_counter()
         data = meta_episodes(agent, args)
         result = probe_beliefs(belief, data, positions)
         rows += [(agent, figure, result[figure]) for figure in FIGURES
                  if any(v is not None for v in result[figure].values())]
-        steps.append((agent, mu_steps(belief, data, args.max_steps)))
+        mu = every_mu(belief, data)
+        steps.append((agent, mu_steps(mu, args.max_steps)))
+        if smoothings:
+            smoothed.append((agent, smoothing_rows(mu, data, positions, args.max_steps,
+                                                   smoothings)))
         print(f"{agent}: {data.num_contexts} meta-episodes played and probed in "
               f"{time.perf_counter() - tick:.0f} s", flush=True)
     print(f"\nbelief {args.belief} on {args.benchmark} {args.split} ({args.variations} "
@@ -132,6 +179,15 @@ def main() -> None:
     for agent, moves in steps:
         print(f"| {Path(agent).name} | {moves['mu_step_episode1']:.3f} | {moves['mu_step']:.3f} "
               f"| {moves['lag10_over_lag1']:.1f} |")
+    if smoothed:
+        print("\n| agent | smoothing | mu_step, episode 1 | "
+              + " | ".join(f"[s, b] at p = {p}" for p in positions) + " |")
+        print("|---|---|---|" + "---|" * len(positions))
+        for agent, table in smoothed:
+            for a, step, r2 in table:
+                cells = " | ".join("-" if r2.get(p) is None else f"{r2[p]:.3f}"
+                                   for p in positions)
+                print(f"| {Path(agent).name} | {a:g} | {step:.3f} | {cells} |")
 
 
 if __name__ == "__main__":
