@@ -36,7 +36,10 @@ policy can find it only through the rewards. For each task the script
    and goal-supervised, then frozen: ``RECIPE_FIELDS``), and ``craft-recipe-agents-frozen``
    and ``gru-recipe-agents-frozen`` (the same with the meta-episodes that seed 0 of ``none``
    and of ``gru-recipe-frozen`` play added), and ``craft-recipe-klprev-frozen`` (the recipe's
-   CRAFT with its KL to the previous posterior instead of N(0, I)),
+   CRAFT with its KL to the previous posterior instead of N(0, I)), and
+   ``craft-recipe-smooth0.8-frozen`` and ``gru-recipe-smooth0.8-frozen`` (the recipe's
+   beliefs, the policy reading their moving average over the meta-episode:
+   ``--ppo belief_smoothing=0.8``),
 4. scores every run with ``craft evaluate --split test``: the ML1 test variations, goals never
    trained on, mean action, one meta-episode of n_H episodes per variation,
 5. prints, and writes to ``OUT/learning_check.md`` (and ``--doc``), per task and system the
@@ -163,15 +166,21 @@ BELIEF_NOTES = {"gru-frozen": "the same recipe", "craft-finetune": "then its onl
                 "gru-recipe-agents-frozen": "the goal recipe's GRU, agents' meta-episodes "
                                             "added",
                 "craft-recipe-klprev-frozen": "the goal recipe's CRAFT, its KL to the previous "
-                                              "posterior"}
+                                              "posterior",
+                "craft-recipe-smooth0.8-frozen": "the goal recipe's CRAFT, read by the policy "
+                                                 "as a moving average (a = 0.8)",
+                "gru-recipe-smooth0.8-frozen": "the goal recipe's GRU, read by the policy as a "
+                                               "moving average (a = 0.8)"}
 # the finetuned goal-recipe beliefs' online ELBO: 2 updates per PPO update at the recipe's step
 # size, not the paper's 10 at 1e-3, which would add about 16 s of one core to each of 208 updates
 ONLINE_ELBO = ["--elbo", "updates=2", "--elbo", "lr=1e-4"]
 
 
-def frozen(belief: str) -> tuple[list[str], str]:
-    """A system that starts from ``belief`` (a ``BELIEFS`` key) and keeps it frozen."""
-    return ["--belief", BELIEFS[belief][0], "--belief-mode", "frozen"], belief
+def frozen(belief: str, smoothing: float = 0.0) -> tuple[list[str], str]:
+    """A system that starts from ``belief`` (a ``BELIEFS`` key) and keeps it frozen; with
+    ``smoothing``, its policy reads the belief's moving average (``belief_smoothing``)."""
+    smoothed = ["--ppo", f"belief_smoothing={smoothing}"] if smoothing else []
+    return ["--belief", BELIEFS[belief][0], "--belief-mode", "frozen", *smoothed], belief
 
 
 # system -> (`craft finetune` flags, the belief key it starts from or None)
@@ -205,6 +214,10 @@ SYSTEMS = {
     "craft-recipe-agents-frozen": frozen("craft-recipe-agents"),
     "gru-recipe-agents-frozen": frozen("gru-recipe-agents"),
     "craft-recipe-klprev-frozen": frozen("craft-recipe-klprev"),
+    # the same beliefs, steadier: CRAFT's mean moves 2-3 times as far per step as the GRU's,
+    # and a = 0.8 brings it to the GRU's step at the same goal R^2 (bench/belief_on_agent.py)
+    "craft-recipe-smooth0.8-frozen": frozen("craft-recipe", smoothing=0.8),
+    "gru-recipe-smooth0.8-frozen": frozen("gru-recipe", smoothing=0.8),
 }
 # the noisy oracles: system -> the std of their goal's error
 ORACLE_NOISE = {s: float(flags[-1]) for s, (flags, _) in SYSTEMS.items()
