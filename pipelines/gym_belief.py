@@ -10,6 +10,11 @@ new meta-episode. The belief is inference only and frozen: no gradient of the ag
 library ever reaches it.
 
     env = BeliefObservation(metaworld_meta_env("reach-v3"), "runs/pre-craft")
+    env = BeliefObservation(metaworld_meta_env("reach-v3"), "runs/pre-craft", smoothing=0.8)
+
+With ``smoothing`` A the belief part is the moving average b_t = A b_{t-1} + (1 - A)
+(mu_t, sigma_t) over the meta-episode, what ``craft finetune --ppo belief_smoothing=A`` feeds
+its policy.
 """
 
 from __future__ import annotations
@@ -32,13 +37,18 @@ class BeliefObservation(gym.ObservationWrapper):
     values (default the model's; ``torch.bfloat16`` is faster on long contexts, its beliefs
     within about 2e-2 of float32's on a trained model). The belief at the final observation
     of a meta-episode (the truncation, which a library bootstraps from) has seen the whole
-    meta-episode.
+    meta-episode. ``smoothing`` in [0, 1): the belief part as its moving average over the
+    meta-episode, restarted at every ``reset`` (0: the belief as it is).
     """
 
     def __init__(self, env: gym.Env, belief: BeliefModel | str | os.PathLike,
-                 device: str | torch.device = "cpu", kv_dtype: torch.dtype | None = None
-                 ) -> None:
+                 device: str | torch.device = "cpu", kv_dtype: torch.dtype | None = None,
+                 smoothing: float = 0.0) -> None:
         super().__init__(env)
+        if not 0 <= smoothing < 1:
+            raise ValueError(f"smoothing must be in [0, 1), got {smoothing!r}")
+        self.smoothing = smoothing
+        self._smoothed: np.ndarray | None = None
         self.device = torch.device(device)
         self.belief = (belief if isinstance(belief, BeliefModel)
                        else load_belief(belief, device=self.device)).to(self.device).eval()
@@ -62,6 +72,7 @@ class BeliefObservation(gym.ObservationWrapper):
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         # a new meta-episode: a new task, so a cleared context
         self._cache = self.belief.start(1, kv_dtype=self.kv_dtype)
+        self._smoothed = None
         self._arrival, self._reset = 0.0, True
         self._action.zero_()
         obs, info = self.env.reset(seed=seed, options=options)
@@ -88,5 +99,9 @@ class BeliefObservation(gym.ObservationWrapper):
             self._cache, state, torch.tensor([self._arrival], device=self.device),
             torch.tensor([self._reset], device=self.device),
             self._action if self.belief.uses_actions else None)
-        return np.concatenate([np.asarray(observation, np.float32).reshape(-1),
-                               mu[0].float().cpu().numpy(), std[0].float().cpu().numpy()])
+        b = torch.cat([mu[0], std[0]]).float().cpu().numpy()
+        if self.smoothing:
+            a = self.smoothing
+            self._smoothed = b if self._smoothed is None else a * self._smoothed + (1 - a) * b
+            b = self._smoothed
+        return np.concatenate([np.asarray(observation, np.float32).reshape(-1), b])

@@ -90,6 +90,25 @@ def test_the_wrappers_beliefs_equal_infer_over_the_meta_episode(name, tmp_path):
     np.testing.assert_array_equal(first[39:], np.r_[np.zeros(latent), np.ones(latent)])
 
 
+def test_the_wrapper_smooths_the_belief_as_finetune_does():
+    belief, a = tiny_belief("craft"), 0.7
+    raw_env, smooth_env = (
+        BeliefObservation(metaworld_meta_env("reach-v3", episodes_per_meta=N_H, max_steps=H),
+                          belief, smoothing=smoothing) for smoothing in (0.0, a))
+    raw, smoothed = play(raw_env)[0], play(smooth_env)[0]  # the same seeded meta-episode
+    np.testing.assert_array_equal(smoothed[:, :39], raw[:, :39])
+    average = [raw[0, 39:]]
+    for t in range(1, len(raw)):
+        average.append(a * average[-1] + (1 - a) * raw[t, 39:])
+    np.testing.assert_allclose(smoothed[:, 39:], np.stack(average), atol=1e-6)
+    assert not np.allclose(smoothed[2:, 39:], raw[2:, 39:], atol=1e-4)
+    first, _ = smooth_env.reset(seed=1)  # restarted: the prior again
+    np.testing.assert_array_equal(first[39:], raw[0, 39:])
+    with pytest.raises(ValueError, match=r"smoothing must be in \[0, 1\)"):
+        BeliefObservation(metaworld_meta_env("reach-v3", episodes_per_meta=1, max_steps=5),
+                          belief, smoothing=1.0)
+
+
 def test_a_belief_of_another_state_size_is_refused():
     belief = build_belief("gru", state_dim=7, **tiny_sizes("gru"))
     with pytest.raises(ValueError, match="the belief reads 7-d states"):
