@@ -39,7 +39,9 @@ policy can find it only through the rewards. For each task the script
    CRAFT with its KL to the previous posterior instead of N(0, I)), and
    ``craft-recipe-smooth0.8-frozen`` and ``gru-recipe-smooth0.8-frozen`` (the recipe's
    beliefs, the policy reading their moving average over the meta-episode:
-   ``--ppo belief_smoothing=0.8``),
+   ``--ppo belief_smoothing=0.8``), and ``craft-recipe-agents-smooth0.8-frozen`` and
+   ``gru-recipe-agents-smooth0.8-frozen`` (the same for the beliefs pretrained with the
+   agents' meta-episodes added),
 4. scores every run with ``craft evaluate --split test``: the ML1 test variations, goals never
    trained on, mean action, one meta-episode of n_H episodes per variation,
 5. prints, and writes to ``OUT/learning_check.md`` (and ``--doc``), per task and system the
@@ -170,7 +172,13 @@ BELIEF_NOTES = {"gru-frozen": "the same recipe", "craft-finetune": "then its onl
                 "craft-recipe-smooth0.8-frozen": "the goal recipe's CRAFT, read by the policy "
                                                  "as a moving average (a = 0.8)",
                 "gru-recipe-smooth0.8-frozen": "the goal recipe's GRU, read by the policy as a "
-                                               "moving average (a = 0.8)"}
+                                               "moving average (a = 0.8)",
+                "craft-recipe-agents-smooth0.8-frozen": "the goal recipe's CRAFT, agents' "
+                                                        "meta-episodes added, read as a moving "
+                                                        "average (a = 0.8)",
+                "gru-recipe-agents-smooth0.8-frozen": "the goal recipe's GRU, agents' "
+                                                      "meta-episodes added, read as a moving "
+                                                      "average (a = 0.8)"}
 # the finetuned goal-recipe beliefs' online ELBO: 2 updates per PPO update at the recipe's step
 # size, not the paper's 10 at 1e-3, which would add about 16 s of one core to each of 208 updates
 ONLINE_ELBO = ["--elbo", "updates=2", "--elbo", "lr=1e-4"]
@@ -218,6 +226,8 @@ SYSTEMS = {
     # and a = 0.8 brings it to the GRU's step at the same goal R^2 (bench/belief_on_agent.py)
     "craft-recipe-smooth0.8-frozen": frozen("craft-recipe", smoothing=0.8),
     "gru-recipe-smooth0.8-frozen": frozen("gru-recipe", smoothing=0.8),
+    "craft-recipe-agents-smooth0.8-frozen": frozen("craft-recipe-agents", smoothing=0.8),
+    "gru-recipe-agents-smooth0.8-frozen": frozen("gru-recipe-agents", smoothing=0.8),
 }
 # the noisy oracles: system -> the std of their goal's error
 ORACLE_NOISE = {s: float(flags[-1]) for s, (flags, _) in SYSTEMS.items()
