@@ -144,7 +144,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0, help="of the resets, as craft evaluate")
     parser.add_argument("--positions", default="2,100,199,200,300,400,599")
     parser.add_argument("--smoothing", default="",
-                        help="comma-separated moving-average coefficients in [0, 1) to compare")
+                        help="comma-separated moving-average coefficients in (0, 1) to compare")
     args = parser.parse_args()
     torch.set_num_threads(1)
     positions = [int(p) for p in args.positions.split(",")]

@@ -199,8 +199,7 @@ class FinetuneConfig:
 RESUME_IDENTITY = ("belief", "belief_init", "belief_mode", "benchmark", "variations",
                    "benchmark_seed", "num_envs", "episodes_per_meta", "max_steps", "seed",
                    "normalize_rewards", "ppo", "elbo", "model", "experience", "oracle_noise")
-# what runs from before the PPO presets (and the noisy oracle, and the smoothed belief) trained
-# with
+# what runs from before the PPO presets, the noisy oracle and the smoothed belief trained with
 RESUME_BEFORE = {"ppo": {"preset": "craft", **PPO_PRESETS["craft"], "belief_smoothing": 0.0},
                  "oracle_noise": 0.0}
 
