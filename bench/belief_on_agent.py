@@ -41,6 +41,7 @@ from craft_data.benchmarks import load_benchmark
 from craft_data.contexts import ContextData
 from craft_data.vector_env import Assignment
 from craft_model import BeliefModel, load_belief
+from craft_model.modeling_policy import smoothed_belief
 from pipelines.cluster import make_vector_env
 from pipelines.probe import DEFAULT_FOLDS, probe_beliefs, read_beliefs
 from pipelines.probe_fit import cross_val_r2, grouped_folds
@@ -104,11 +105,11 @@ def mu_steps(mu: np.ndarray, episode_len: int) -> dict[str, float]:
 
 
 def moving_average(mu: np.ndarray, a: float) -> np.ndarray:
-    """b_p = a b_{p-1} + (1 - a) mu_p along axis 1, b_0 = mu_0: what the policy reads with
-    ``belief_smoothing`` a (pipelines.rl.rollout.PolicyActor), here of mu alone."""
-    out = mu.copy()
-    for p in range(1, mu.shape[1]):
-        out[:, p] = a * out[:, p - 1] + (1 - a) * mu[:, p]
+    """(C, P, L) what the policy reads with ``belief_smoothing`` a along axis 1, here of mu
+    alone."""
+    out, b = np.empty_like(mu), None
+    for p in range(mu.shape[1]):
+        out[:, p] = b = smoothed_belief(b, mu[:, p], a)
     return out
 
 

@@ -29,7 +29,7 @@ class PolicyConfig:
     # the belief input as an exponential moving average of (mu, sigma) over a meta-episode's
     # steps, b_t = a b_{t-1} + (1 - a) (mu_t, sigma_t), restarted with each meta-episode: a
     # belief whose mean jitters from step to step reaches the policy steadier, about 1 / (1 - a)
-    # steps late (0: the belief as it is; the actor that steps the belief applies it)
+    # steps late (0: the belief as it is; whoever steps the belief applies it: smoothed_belief)
     belief_smoothing: float = 0.0
     std_range: tuple[float, float] | None = None  # the action std clamped to [low, high]
 

@@ -47,6 +47,16 @@ class RunningNorm(nn.Module):
 _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 
 
+def smoothed_belief[B](previous: B | None, belief: B, smoothing: float) -> B:
+    """One step of the belief input that ``PolicyConfig.belief_smoothing`` asks for:
+    b_t = a b_{t-1} + (1 - a) (mu_t, sigma_t), and b_0 the first belief (``previous`` None).
+    Tensors and numpy arrays alike; whoever steps the belief keeps ``previous``.
+
+        b = smoothed_belief(b, belief_now, agent.config.belief_smoothing)
+    """
+    return belief if previous is None else smoothing * previous + (1 - smoothing) * belief
+
+
 def _check_belief_input(config: PolicyConfig, belief: Tensor | None) -> None:
     if (belief is None) != (config.belief_dim == 0):
         raise ValueError("this policy was built "

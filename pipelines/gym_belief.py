@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from craft_model import BeliefModel, load_belief
+from craft_model.modeling_policy import smoothed_belief
 
 
 class BeliefObservation(gym.ObservationWrapper):
@@ -101,7 +102,5 @@ class BeliefObservation(gym.ObservationWrapper):
             self._action if self.belief.uses_actions else None)
         b = torch.cat([mu[0], std[0]]).float().cpu().numpy()
         if self.smoothing:
-            a = self.smoothing
-            self._smoothed = b if self._smoothed is None else a * self._smoothed + (1 - a) * b
-            b = self._smoothed
+            b = self._smoothed = smoothed_belief(self._smoothed, b, self.smoothing)
         return np.concatenate([np.asarray(observation, np.float32).reshape(-1), b])

@@ -38,7 +38,7 @@ from craft_data.vector_env import (
     split_groups,
 )
 from craft_model import BeliefModel
-from craft_model.modeling_policy import ActorCritic
+from craft_model.modeling_policy import ActorCritic, smoothed_belief
 
 # dtypes of the keys and values a belief step caches in rollouts (craft_model's
 # BeliefModel.start): bfloat16 reads half the bytes of float32 per step on long contexts, its
@@ -231,9 +231,7 @@ class PolicyActor:
             return None
         b = self.tracker.step(s)
         if self.smoothing:
-            a = self.smoothing
-            self.smoothed = b if self.smoothed is None else a * self.smoothed + (1 - a) * b
-            b = self.smoothed
+            b = self.smoothed = smoothed_belief(self.smoothed, b, self.smoothing)
         return b
 
     def act(self, states: np.ndarray, goals: np.ndarray | None) -> Decision:
