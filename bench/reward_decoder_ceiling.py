@@ -13,11 +13,15 @@ inputs in place of b:
 
 - ``goal``: the goal alone, what a belief that knows the task exactly gives;
 - ``goal+copy``: the goal and the last reward seen (the copy's own prediction), what a belief
-  that also carries the last reward gives.
+  that also carries the last reward gives;
+- ``none``: no task at all (a constant in place of b), what the states alone give the
+  decoder: beside ``goal`` it says how much of a decoder's lead over the copy needs the task.
 
 ``--head bounded`` squashes the decoder's output into the training rewards' range (the belief
 models' decoder is linear there): a reward that rests at its maximum is then met by a
-saturated sigmoid rather than by fitting a constant.
+saturated sigmoid rather than by fitting a constant. ``--head residual`` adds the decoder's
+output to the copy (both on the decoder's scale): it predicts the reward's change over the
+transition, which is 0 wherever the reward rests.
 
 No belief is trained: where the ``goal`` decoder does not beat the copy, knowing the task is
 not enough for this decoder to beat it; what stops it is its precision as a fit.
@@ -46,7 +50,10 @@ from craft_model import build_belief, scale_rewards
 from pipelines.probe import last_seen_reward
 from pipelines.probe_fit import r2_score
 
-INPUTS = ("goal", "goal+copy")
+INPUTS = ("goal", "goal+copy", "none")
+HEADS = ("linear", "bounded", "residual")
+# the size of what each input puts where the decoder reads b
+TASK_DIM = {"goal": 3, "goal+copy": 4, "none": 1}
 
 
 def transitions(data: ContextData, rewards: np.ndarray, goals: np.ndarray
@@ -77,41 +84,51 @@ def training_set(data: ContextData) -> dict[str, np.ndarray]:
 class GoalDecoder(torch.nn.Module):
     """The reward decoder of a belief model built as the goal recipe decodes (f_r(s_j, s_{j+1},
     b)), normalising and scaling states and rewards as that model does, with the normalised
-    goal (and, for ``goal+copy``, the last reward on the decoder's scale) where it reads b.
-    With ``bounds`` (the training targets' least and greatest) its output is squashed into
-    them by a sigmoid, so that a reward that rests at its maximum can be met without a fit to
-    a constant."""
+    goal (and, for ``goal+copy``, the last reward on the decoder's scale; for ``none``, a
+    constant 0) where it reads b. With ``bounds`` (the training targets' least and greatest)
+    its output is squashed into them by a sigmoid, so that a reward that rests at its maximum
+    can be met without a fit to a constant; with ``residual`` it is added to the copy's."""
 
-    def __init__(self, state_dim: int, inputs: str, reward_scale: str, norm: Normalization):
+    def __init__(self, state_dim: int, inputs: str, reward_scale: str, norm: Normalization,
+                 residual: bool = False):
         super().__init__()
         # only its reward decoder and its normalisation are used: every belief model's are these
         self.model = build_belief(
-            "gru", state_dim=state_dim, latent_dim=3 + (inputs == "goal+copy"),
+            "gru", state_dim=state_dim, latent_dim=TASK_DIM[inputs],
             reward_scale=reward_scale, reward_decoder_next_state=True,
             state_mean=norm.state_mean, state_std=norm.state_std,
             reward_mean=norm.reward_mean, reward_std=norm.reward_std)
         self.decoder = self.model.reward_decoder
         self.goal_mean, self.goal_std = norm.goal_mean, norm.goal_std
         self.inputs = inputs
+        self.residual = residual
         self.bounds: tuple[float, float] | None = None
 
     def features(self, data: ContextData, rows: dict[str, np.ndarray]
                  ) -> tuple[torch.Tensor, ...]:
-        """The decoder's inputs (s_j, s_{j+1}, task) of ``rows``, normalised, and its target."""
+        """The decoder's inputs (s_j, s_{j+1}, task, the copy on the decoder's scale) of
+        ``rows``, normalised, and its target."""
         def tensor(a: np.ndarray) -> torch.Tensor:
             return torch.as_tensor(np.asarray(a, np.float32))
 
         with torch.no_grad():
             states = self.model._norm_states(tensor(data.states))
-            task = [tensor((rows["goal"] - self.goal_mean) / self.goal_std)]
+            copy = self.model.reward_target(tensor(rows["copy"]))
+            if self.inputs == "none":
+                task = torch.zeros(len(copy), 1)
+            else:
+                task = tensor((rows["goal"] - self.goal_mean) / self.goal_std)
             if self.inputs == "goal+copy":
-                task.append(self.model._norm_rewards(tensor(rows["copy"]))[:, None])
-            return (states[rows["frame"]], states[rows["frame"] + 1], torch.cat(task, 1),
+                task = torch.cat([task, self.model._norm_rewards(tensor(rows["copy"]))[:, None]],
+                                 1)
+            return (states[rows["frame"]], states[rows["frame"] + 1], task, copy,
                     self.model.reward_target(tensor(rows["reward"])))
 
-    def forward(self, state: torch.Tensor, next_state: torch.Tensor,
-                task: torch.Tensor) -> torch.Tensor:
+    def forward(self, state: torch.Tensor, next_state: torch.Tensor, task: torch.Tensor,
+                copy: torch.Tensor) -> torch.Tensor:
         out = self.decoder(task, state, next_state, None)  # (N,)
+        if self.residual:
+            return copy + out
         if self.bounds is None:
             return out
         low, high = self.bounds
@@ -127,8 +144,8 @@ def fit(decoder: GoalDecoder, inputs: tuple[torch.Tensor, ...], steps: int, batc
     losses = []
     for _ in range(steps):
         pick = torch.randint(len(inputs[0]), (batch,), generator=generator)
-        state, next_state, task, target = (x[pick] for x in inputs)
-        loss = (decoder(state, next_state, task) - target).pow(2).mean()
+        *features, target = (x[pick] for x in inputs)
+        loss = (decoder(*features) - target).pow(2).mean()
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
@@ -144,8 +161,8 @@ def probe(decoder: GoalDecoder, data: ContextData,
     out: dict[str, dict[int, float | None]] = {m: {} for m in (
         "reward_r2", "reward_r2_copy", "reward_rmse", "reward_rmse_copy")}
     with torch.no_grad():
-        state, next_state, task, _ = decoder.features(data, rows)
-        pred = decoder.model.reward_from_target(decoder(state, next_state, task)).double().numpy()
+        *features, _ = decoder.features(data, rows)
+        pred = decoder.model.reward_from_target(decoder(*features)).double().numpy()
     for p in positions:
         here = rows["position"] == p
         if not here.any():  # p = H: a reset, no transition inside an episode
@@ -175,9 +192,10 @@ def main() -> None:
     parser.add_argument("--horizon", type=int, required=True, help="H, steps per episode")
     parser.add_argument("--inputs", default=",".join(INPUTS), help=f"of {', '.join(INPUTS)}")
     parser.add_argument("--reward-scale", default="symlog", choices=["linear", "symlog"])
-    parser.add_argument("--head", default="linear", choices=["linear", "bounded"],
-                        help="the decoder's output as the belief models have it (linear), or "
-                        "squashed into the training rewards' range by a sigmoid")
+    parser.add_argument("--head", default="linear", choices=HEADS,
+                        help="the decoder's output as the belief models have it (linear), "
+                        "squashed into the training rewards' range by a sigmoid (bounded), or "
+                        "added to the copy (residual)")
     parser.add_argument("--steps", type=int, default=20_000)
     parser.add_argument("--batch-size", type=int, default=1024, help="transitions per update")
     parser.add_argument("--lr", type=float, default=1e-3)
@@ -206,7 +224,8 @@ def main() -> None:
     for inputs in chosen:
         tick = time.perf_counter()
         torch.manual_seed(args.seed)  # each input's decoder starts alike, whatever ran before
-        decoder = GoalDecoder(train.state_dim, inputs, args.reward_scale, norm)
+        decoder = GoalDecoder(train.state_dim, inputs, args.reward_scale, norm,
+                              residual=args.head == "residual")
         inputs_and_target = decoder.features(train, rows)
         if args.head == "bounded":
             target = inputs_and_target[-1]
