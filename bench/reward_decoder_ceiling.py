@@ -112,15 +112,15 @@ class GoalDecoder(torch.nn.Module):
             return torch.as_tensor(np.asarray(a, np.float32))
 
         with torch.no_grad():
-            states = self.model._norm_states(tensor(data.states))
+            states = self.model.normalize_states(tensor(data.states))
             copy = self.model.reward_target(tensor(rows["copy"]))
             if self.inputs == "none":
                 task = torch.zeros(len(copy), 1)
             else:
                 task = tensor((rows["goal"] - self.goal_mean) / self.goal_std)
             if self.inputs == "goal+copy":
-                task = torch.cat([task, self.model._norm_rewards(tensor(rows["copy"]))[:, None]],
-                                 1)
+                last = self.model.normalize_rewards(tensor(rows["copy"]))[:, None]
+                task = torch.cat([task, last], 1)
             return (states[rows["frame"]], states[rows["frame"] + 1], task, copy,
                     self.model.reward_target(tensor(rows["reward"])))
 

@@ -244,10 +244,12 @@ class BeliefModel(nn.Module):
                 t = torch.where(t < MIN_STD, torch.ones_like(t), t)
             buf.copy_(t.to(buf))
 
-    def _norm_states(self, states: Tensor) -> Tensor:
+    def normalize_states(self, states: Tensor) -> Tensor:
+        """States as the model reads them: standardised by the pretraining statistics."""
         return (states - self.state_mean) / self.state_std
 
-    def _norm_rewards(self, rewards: Tensor) -> Tensor:
+    def normalize_rewards(self, rewards: Tensor) -> Tensor:
+        """Raw rewards as the model reads them: on its reward scale, then standardised."""
         return (scale_rewards(rewards, self.config.reward_scale) - self.reward_mean) \
             / self.reward_std
 
@@ -255,7 +257,7 @@ class BeliefModel(nn.Module):
         """What the reward decoder is trained to output for raw rewards (``reward_targets``)."""
         if self.config.reward_targets == "raw":
             return rewards
-        return self._norm_rewards(rewards)
+        return self.normalize_rewards(rewards)
 
     def reward_from_target(self, targets: Tensor) -> Tensor:
         """Raw rewards from the reward decoder's scale: the inverse of ``reward_target``."""
@@ -314,7 +316,7 @@ class BeliefModel(nn.Module):
         dtype = self.state_mean.dtype
         resets = resets.bool().clone()
         resets[:, 0] = True  # a context always starts with an episode
-        rho = self._norm_rewards(rewards.to(dtype)).masked_fill(resets, 0.0)
+        rho = self.normalize_rewards(rewards.to(dtype)).masked_fill(resets, 0.0)
         reward_tokens = torch.stack([rho, resets.to(dtype)], dim=-1)  # (B, T, 2)
         prev_actions = None
         if self.uses_actions:
@@ -322,7 +324,7 @@ class BeliefModel(nn.Module):
             # a_{t-1}, kept across episode boundaries: zeroing it at a reset would tell output
             # t that s_t starts an episode, which no other model learns before output t + 1
             prev_actions = F.pad(actions[:, :-1], (0, 0, 1, 0))
-        return self._norm_states(states.to(dtype)), reward_tokens, prev_actions
+        return self.normalize_states(states.to(dtype)), reward_tokens, prev_actions
 
     def _check_actions(self, actions: Tensor | None, lead: tuple[int, ...]) -> Tensor:
         shape = (*lead, self.config.action_dim)
@@ -422,14 +424,14 @@ class BeliefModel(nn.Module):
         # rows at a context's first token (none when n_min > 0: the ops are skipped)
         first = cache.lengths == 0 if n_min == 0 else None  # (B,)
         reset = reset.bool() if first is None else reset.bool() | first
-        rho = self._norm_rewards(arrival_reward.to(dtype)).masked_fill(reset, 0.0)
+        rho = self.normalize_rewards(arrival_reward.to(dtype)).masked_fill(reset, 0.0)
         reward_token = torch.stack([rho, reset.to(dtype)], dim=-1)  # (B, 2)
         prev_action = None
         if self.uses_actions:
             prev_action = self._check_actions(action, (B,))
             if first is not None:
                 prev_action = prev_action.masked_fill(first[:, None], 0.0)
-        stats = self._step(cache, self._norm_states(state.to(dtype)), reward_token, prev_action,
+        stats = self._step(cache, self.normalize_states(state.to(dtype)), reward_token, prev_action,
                            n_max, n_min == n_max)
         if first is not None:
             stats = stats.masked_fill(first[:, None], 0.0)  # prior: mu 0, log-variance 0

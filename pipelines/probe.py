@@ -177,7 +177,7 @@ def _read_batch(belief: BeliefModel, data: ContextData, contexts: np.ndarray,
     running = mu[:, 1:].cumsum(1)[:, p - 1] / p[None, :, None].to(dtype)
     mu_p, std_p = mu[:, p], std[:, p]  # (B, P, L)
     kl = 0.5 * (mu_p.pow(2) + std_p.pow(2) - 1.0) - std_p.clamp(min=MIN_STD).log()
-    s = belief._norm_states(states)  # the decoders read normalised states, as in the ELBO
+    s = belief.normalize_states(states)  # the decoders read normalised states, as in the ELBO
     action_prev = None if actions is None else actions[:, p - 1]
     pred = belief.reward_decoder(mu_p, s[:, p - 1], s[:, p], action_prev)  # (B, P)
     out = {"mu": mu_p, "running": running, "kl": kl,
