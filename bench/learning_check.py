@@ -161,6 +161,8 @@ BELIEF_NOTES = {"gru-frozen": "the same recipe", "craft-finetune": "then its onl
                                                       "updates per PPO update",
                 "craft-recipe-frozen": "the goal recipe's CRAFT of docs/belief_recipe.md, "
                                        "relabelled",
+                "craft-recipe-finetune": "the goal recipe's CRAFT, then 2 online ELBO updates "
+                                         "per PPO update",
                 "gru-recipe-frozen": "the goal recipe's GRU of docs/belief_recipe.md, "
                                      "relabelled",
                 "craft-recipe-agents-frozen": "the goal recipe's CRAFT, agents' meta-episodes "
@@ -218,6 +220,10 @@ SYSTEMS = {
     "craft-goal-relabel-agents-finetune": (["--belief", "craft", "--belief-mode", "finetune",
                                             *ONLINE_ELBO], "craft-goal-relabel-agents"),
     "craft-recipe-frozen": frozen("craft-recipe"),
+    # the goal recipe's CRAFT, then its online ELBO on the agent's own meta-episodes, which it
+    # reads less well than the GRU's agent's (ONLINE_ELBO)
+    "craft-recipe-finetune": (["--belief", "craft", "--belief-mode", "finetune", *ONLINE_ELBO],
+                              "craft-recipe"),
     "gru-recipe-frozen": frozen("gru-recipe"),
     "craft-recipe-agents-frozen": frozen("craft-recipe-agents"),
     "gru-recipe-agents-frozen": frozen("gru-recipe-agents"),
