@@ -41,7 +41,8 @@ policy can find it only through the rewards. For each task the script
    beliefs, the policy reading their moving average over the meta-episode:
    ``--ppo belief_smoothing=0.8``), and ``craft-recipe-agents-smooth0.8-frozen`` and
    ``gru-recipe-agents-smooth0.8-frozen`` (the same for the beliefs pretrained with the
-   agents' meta-episodes added),
+   agents' meta-episodes added), and ``craft-recipe-finetune`` (the recipe's CRAFT, then its
+   online ELBO on the agent's own meta-episodes: ``ONLINE_ELBO``),
 4. scores every run with ``craft evaluate --split test``: the ML1 test variations, goals never
    trained on, mean action, one meta-episode of n_H episodes per variation,
 5. prints, and writes to ``OUT/learning_check.md`` (and ``--doc``), per task and system the
